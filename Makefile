@@ -1,0 +1,28 @@
+# Two commands set up and run everything on a fresh machine (Python >= 3.11 with venv; no root):
+#   make demo   render the default scene (8-band, plane at 100 mm) into out/demo, with previews
+#   make test   run the test suite
+# Everything is installed into a project-local virtual environment, .venv/.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test bench clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[test]'
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(VENV)/bin/slsim render scenes/plane.toml --camera ms8 --spp 16 --seed 1 --out out/demo --force
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+bench: $(STAMP)
+	$(PY) benchmarks/render_noise.py
+
+clean:
+	rm -rf $(VENV) out

@@ -1,0 +1,13 @@
+"""slsim: physically based simulator of the multispectral structured-light endoscope.
+
+Stages, one module each: ``spectra`` (cited data) -> ``projector`` (probe physics) -> ``scene``
+(shapes, rig) -> ``filters`` / ``camera`` -> ``render`` (Mitsuba 3) and ``truth`` (ray casting)
+-> ``pipeline`` (a labelled frame) -> ``frame`` (on disk). Importing slsim only points drjit at a
+working libLLVM (``backend.configure_llvm``); no Mitsuba variant is chosen until one is needed.
+"""
+from slsim import backend as _backend
+from slsim.frame import Frame, load_frame
+
+_backend.configure_llvm()
+
+__all__ = ["Frame", "load_frame"]

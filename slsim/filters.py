@@ -1,0 +1,72 @@
+"""Camera filter sets: the spectral response of each output channel, in band order.
+
+A filter set is what a filter-ablation study varies: the RGB Bayer camera ("rgb"), the 8-band
+filter-wheel camera ("ms8"), or any user set from a TOML band list (see spectra/README.md) or a CSV
+of curves (first column wavelength_nm, one column per channel, provenance header).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import colour
+import numpy as np
+
+from slsim import spectra
+from slsim.config import ConfigError
+from slsim.grid import WAVELENGTH_GRID_NM, resample
+
+BUILTIN_FILTER_SETS = {"rgb": spectra.load_rgb_sensitivities, "ms8": spectra.load_ms8_filters}
+
+
+@dataclass(frozen=True, eq=False)
+class FilterSet:
+    """Channel responses on the common grid.
+
+    ``transmission`` : (C, L) float64, relative response of each channel (0..1) on WAVELENGTH_GRID_NM.
+    ``names`` : C channel names, in band order (increasing peak wavelength for the shipped sets).
+    ``spec`` : how it was specified ("rgb", "ms8" or a file path), recorded in each frame.
+    """
+
+    spec: str
+    names: tuple[str, ...]
+    transmission: np.ndarray
+
+    @property
+    def n_channels(self) -> int:
+        return len(self.names)
+
+    @property
+    def peak_wavelength_nm(self) -> np.ndarray:
+        """(C,) wavelength of each channel's maximum response, nm."""
+        return WAVELENGTH_GRID_NM[np.argmax(self.transmission, axis=1)]
+
+    def to_msds(self) -> colour.MultiSpectralDistributions:
+        """The set as colour-science MultiSpectralDistributions (for plotting or colorimetry)."""
+        return colour.MultiSpectralDistributions(self.transmission.T, WAVELENGTH_GRID_NM,
+                                                 labels=list(self.names), name=self.spec)
+
+
+def load_filter_set(spec: str) -> FilterSet:
+    """"rgb", "ms8", or a path to a ``.toml`` band list / ``.csv`` curve file -> FilterSet.
+
+    Raises ConfigError naming the file (or the unknown name) and what was expected.
+    """
+    if spec in BUILTIN_FILTER_SETS:
+        msds = BUILTIN_FILTER_SETS[spec]()
+    else:
+        path = Path(spec)
+        if path.suffix not in (".toml", ".csv"):
+            raise ConfigError(f"camera: unknown camera {spec!r}: expected one of "
+                              f"{', '.join(BUILTIN_FILTER_SETS)} or a filter file ending .toml or .csv")
+        if not path.is_file():
+            raise ConfigError(f"{path}: filter file not found")
+        try:
+            msds = (spectra.load_filter_set_toml(path) if path.suffix == ".toml"
+                    else spectra.load_csv_spectra(path))
+        except spectra.SpectraFormatError as exc:
+            raise ConfigError(str(exc)) from exc
+    transmission = resample(np.asarray(msds.wavelengths), np.asarray(msds.values).T)
+    if np.any(transmission < 0) or not np.all(transmission.max(axis=1) > 0):
+        raise ConfigError(f"{spec}: every channel needs a non-negative response that is > 0 somewhere")
+    return FilterSet(spec=spec, names=tuple(msds.labels), transmission=transmission)

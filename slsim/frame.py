@@ -1,0 +1,123 @@
+"""The labelled frame on disk: one directory, written atomically, opened with ``load_frame``.
+
+Layout of a frame directory (format "slsim-frame", version 1)::
+
+    frame.json   metadata: format/version, channel names and units, array shapes, the true
+                 calibration, and the record (scene, camera, filter set, projector, render
+                 settings, versions) that renders this frame again bit for bit
+    arrays.npz   image (H, W, C) float32 linear band radiance W/(mm^2 sr); depth_mm (H, W) float32
+                 (NaN: no surface); normal (H, W, 3) float32; label (H, W) int16 (fibre lighting the
+                 pixel directly, -1: none); spot_* (127, ...) per-fibre truth columns
+    spots.csv    the per-fibre truth as a table (fibre_id, wavelength, hit point, u/v, status, ...)
+    scene.ply    the ground-truth mesh (camera frame, mm)
+    preview.png  false-colour picture; labels.png the same with the true spot labels drawn on it
+
+Nothing here imports Mitsuba: frames can be read anywhere numpy is.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+FRAME_FORMAT = "slsim-frame"
+FRAME_VERSION = 1
+IMAGE_UNITS = "W mm^-2 sr^-1 (linear radiance integrated against each channel's response)"
+
+
+class FrameFormatError(ValueError):
+    """A directory that is not a readable slsim frame; the message names the file and field."""
+
+
+@dataclass(frozen=True, eq=False)
+class Frame:
+    """A labelled SL frame. Arrays as in the module docstring; ``spots`` maps column -> (127,) array."""
+
+    image: np.ndarray
+    channels: tuple[str, ...]
+    depth_mm: np.ndarray
+    normal: np.ndarray
+    label: np.ndarray
+    spots: dict[str, np.ndarray]
+    calibration: dict
+    record: dict
+
+    @property
+    def visible(self) -> np.ndarray:
+        """(127,) bool: the spot's centre is on a surface the camera sees, inside the image."""
+        return self.spots["status"] == "visible"
+
+
+def _write_csv(path: Path, table: dict[str, np.ndarray]) -> None:
+    with path.open("w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(table)
+        for row in zip(*table.values()):
+            writer.writerow([f"{v:.6f}" if isinstance(v, (float, np.floating)) else v for v in row])
+
+
+def save_frame(frame: Frame, out_dir: str | Path, *, overwrite: bool = False,
+               extra_files: dict[str, Callable[[Path], None]] | None = None) -> Path:
+    """Write ``frame`` to ``out_dir`` atomically: all files go to a temporary sibling directory that
+    is renamed into place only when complete, so a failure never leaves a partial frame.
+
+    ``extra_files``: name -> writer(path) for additional files (previews, meshes).
+    """
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not overwrite:
+        raise FileExistsError(f"{out_dir}: already exists (use overwrite / --force to replace it)")
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.partial-", dir=out_dir.parent))
+    try:
+        arrays = {"image": frame.image, "depth_mm": frame.depth_mm, "normal": frame.normal,
+                  "label": frame.label}
+        arrays.update({f"spot_{k}": np.asarray(v) for k, v in frame.spots.items()})
+        np.savez_compressed(tmp / "arrays.npz", **arrays)
+        meta = {"format": FRAME_FORMAT, "format_version": FRAME_VERSION, "channels": list(frame.channels),
+                "image_units": IMAGE_UNITS, "image_shape": list(frame.image.shape),
+                "spot_columns": list(frame.spots), "calibration": frame.calibration, "record": frame.record}
+        (tmp / "frame.json").write_text(json.dumps(meta, indent=1))
+        _write_csv(tmp / "spots.csv", frame.spots)
+        for name, writer in (extra_files or {}).items():
+            writer(tmp / name)
+        os.chmod(tmp, 0o755)
+        if out_dir.exists():
+            old = out_dir.with_name(f".{out_dir.name}.old-{os.getpid()}")
+            out_dir.rename(old)
+            tmp.rename(out_dir)
+            shutil.rmtree(old)
+        else:
+            tmp.rename(out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out_dir
+
+
+def load_frame(path: str | Path) -> Frame:
+    """Open a frame directory written by ``save_frame`` (or by ``slsim render``)."""
+    path = Path(path)
+    meta_path = path / "frame.json"
+    try:
+        meta = json.loads(meta_path.read_text())
+    except FileNotFoundError as exc:
+        raise FrameFormatError(f"{meta_path}: not found (is {path} a frame directory?)") from exc
+    except json.JSONDecodeError as exc:
+        raise FrameFormatError(f"{meta_path}: not valid JSON ({exc})") from exc
+    if meta.get("format") != FRAME_FORMAT:
+        raise FrameFormatError(f"{meta_path}: format: expected {FRAME_FORMAT!r}, got {meta.get('format')!r}")
+    if meta.get("format_version") != FRAME_VERSION:
+        raise FrameFormatError(f"{meta_path}: format_version: expected {FRAME_VERSION}, "
+                               f"got {meta.get('format_version')!r}")
+    with np.load(path / "arrays.npz", allow_pickle=False) as arrays:
+        spots = {k: arrays[f"spot_{k}"] for k in meta["spot_columns"]}
+        return Frame(image=arrays["image"], channels=tuple(meta["channels"]), depth_mm=arrays["depth_mm"],
+                     normal=arrays["normal"], label=arrays["label"], spots=spots,
+                     calibration=meta["calibration"], record=meta["record"])

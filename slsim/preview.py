@@ -1,0 +1,51 @@
+"""Pictures of frames: a false-colour preview of any number of channels, with truth labels on top.
+
+Each channel is shown in the sRGB colour of its peak wavelength (so an RGB camera looks natural and
+an 8-band stack looks like the spectrum it samples); the sum is white-balanced, scaled to the
+99.9th percentile and sRGB-encoded.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import colour
+import cv2
+import numpy as np
+
+
+def channel_colours(peak_wavelength_nm: np.ndarray) -> np.ndarray:
+    """(C,) peak wavelengths -> (C, 3) linear sRGB colours (gamut-clipped, max component 1)."""
+    cmfs = colour.MSDS_CMFS["CIE 1931 2 Degree Standard Observer"]
+    xyz = np.array([colour.wavelength_to_XYZ(float(w), cmfs) for w in peak_wavelength_nm])
+    rgb = np.clip(colour.XYZ_to_sRGB(xyz, apply_cctf_encoding=False), 0.0, None)
+    return rgb / np.maximum(rgb.max(axis=1, keepdims=True), 1e-12)
+
+
+def false_colour(image: np.ndarray, peak_wavelength_nm: np.ndarray) -> np.ndarray:
+    """(H, W, C) linear image -> (H, W, 3) uint8 sRGB picture."""
+    colours = channel_colours(peak_wavelength_nm)
+    colours = colours / np.maximum(colours.sum(axis=0, keepdims=True), 1e-12)  # white balance
+    rgb = np.tensordot(np.asarray(image, dtype=np.float64), colours, axes=([2], [0]))
+    scale = np.percentile(rgb, 99.9)
+    rgb = np.clip(rgb / (scale if scale > 0 else 1.0), 0.0, 1.0)
+    return np.round(255 * colour.cctf_encoding(rgb)).astype(np.uint8)
+
+
+def draw_labels(picture: np.ndarray, uv_px: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """Copy of an (H, W, 3) uint8 picture with each label (N,) written at its (N, 2) position."""
+    out = np.ascontiguousarray(picture.copy())
+    scale = max(0.3, picture.shape[1] / 2400)
+    for (u, v), text in zip(uv_px, labels):
+        if not (np.isfinite(u) and np.isfinite(v)):
+            continue
+        centre = (int(round(u)), int(round(v)))
+        cv2.drawMarker(out, centre, (255, 255, 0), cv2.MARKER_CROSS, max(3, int(8 * scale)), 1)
+        cv2.putText(out, str(text), (centre[0] + 3, centre[1] - 3), cv2.FONT_HERSHEY_SIMPLEX, scale,
+                    (255, 255, 255), 1, cv2.LINE_AA)
+    return out
+
+
+def write_png(path: str | Path, picture: np.ndarray) -> None:
+    """Write an (H, W, 3) uint8 RGB picture as PNG."""
+    if not cv2.imwrite(str(path), cv2.cvtColor(picture, cv2.COLOR_RGB2BGR)):
+        raise OSError(f"{path}: could not write PNG")

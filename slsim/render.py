@@ -1,0 +1,387 @@
+"""Mitsuba 3 spectral rendering of the probe's spot pattern (all Mitsuba code of slsim lives here).
+
+* ``ProjectorEmitter``: one delta-position emitter for the whole probe. For a direction it finds the
+  nearest beam on the hexagonal tangent-plane lattice analytically and returns that fibre's
+  spectrum times the beam profile (no 127-light selection variance).
+* Spectral estimator ``"fibre"`` (default): a light pre-pass finds, per pixel, the fibres whose beams
+  can light it; each camera ray draws its 4 wavelengths from a mixture of those fibres' spectra and a
+  defensive share (projector emission + film sensitivity), and each channel is estimated as
+  L(lambda) F_c(lambda) / p(lambda). Unbiased for any scene; noise drops by orders of magnitude
+  because paths land inside the 1-9 nm fibre bands. Rays are generated here (OpenCV pinhole), and
+  ``integrator.sample`` of Mitsuba's ``path`` integrator does the transport.
+* Estimator ``"film"``: Mitsuba's own ``specfilm`` wavelength sampling through ``mi.render`` (the
+  baseline), and emitter ``"spots"``: 127 built-in ``spot`` emitters (the other baseline).
+
+Import this module only after ``slsim.backend.select_variant()`` (its classes derive from the
+variant's Mitsuba types); the variant is chosen once per process.
+
+Output: (H, W, C) float32 linear band-integrated radiance, sum_lambda L(lambda) F_c(lambda) dlambda,
+in W / (mm^2 sr), channels in filter-set (band) order.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from slsim.camera import CameraConfig
+from slsim.config import ConfigError
+from slsim.filters import FilterSet
+from slsim.grid import WAVELENGTH_GRID_NM, WAVELENGTH_MIN_NM, WAVELENGTH_STEP_NM, integrate
+from slsim.projector import N_RINGS, Projector
+from slsim.scene import Rig, Scene
+from slsim.settings import RenderSettings
+
+_N_BINS = WAVELENGTH_GRID_NM.size - 1
+_DEFENSIVE_ROW = 127  # row of the defensive distribution in the sampling tables
+_SQRT3_2 = float(np.sqrt(3) / 2)
+Progress = Callable[[float, str], None]
+
+
+# ------------------------------------------------------------------------------------------------
+# The projector emitter
+# ------------------------------------------------------------------------------------------------
+def _lerp_table(table: mi.Float, row: mi.UInt32, wavelength: mi.Float, active: mi.Bool) -> mi.Float:
+    """Linear interpolation of grid-tabulated rows (row * L + j) at ``wavelength`` nm; 0 off the grid."""
+    pos = (wavelength - WAVELENGTH_MIN_NM) / WAVELENGTH_STEP_NM
+    active = active & (pos >= 0) & (pos <= _N_BINS)
+    j = mi.UInt32(dr.clip(dr.floor(pos), 0, _N_BINS - 1))
+    frac = pos - mi.Float(j)
+    base = row * (_N_BINS + 1) + j
+    lo = dr.gather(mi.Float, table, base, active)
+    hi = dr.gather(mi.Float, table, base + 1, active)
+    return dr.select(active, dr.fma(frac, hi - lo, lo), 0.0)
+
+
+class BeamLattice:
+    """The probe's beams as drjit data: pose, hexagonal tangent-plane lattice and fibre spectra."""
+
+    def __init__(self, projector: Projector, rig: Rig):
+        R = rig.rotation
+        self.centre = mi.Point3f(*(float(v) for v in rig.centre_mm))
+        self.axes = [mi.Vector3f(*(float(v) for v in R[:, k])) for k in range(3)]
+        self.pitch = float(projector.angular_pitch)
+        self.inv_support2 = float(1.0 / projector.support_radius**2)
+        self.inv_norm = float(1.0 / projector.profile_norm)
+        self.lattice = mi.Int32(projector.lattice_table)
+        powered = np.where(projector.fibre_power_w > 0, np.arange(len(projector.fibre_power_w)), -1)
+        self.powered = mi.Int32(powered.astype(np.int32))
+        self.spectra = mi.Float(projector.fibre_spectra_w_per_nm.astype(np.float32).ravel())
+
+    def nearest_beam(self, direction: mi.Vector3f, active: mi.Bool):
+        """World direction from the projector centre (any length) -> (fibre id, rho^2, inside a beam).
+
+        The nearest point of the hexagonal tangent-plane lattice by cube rounding of axial
+        coordinates; rho is the offset from that beam's axis over the support radius. Broken
+        (zero-power) fibres count as outside.
+        """
+        lx, ly, lz = (dr.dot(direction, a) for a in self.axes)
+        active = active & (lz > 1e-6 * dr.norm(direction))
+        tx, ty = lx / lz, ly / lz
+        r_f = ty / (self.pitch * _SQRT3_2)
+        q_f = tx / self.pitch - 0.5 * r_f
+        s_f = -q_f - r_f
+        q, r, s = dr.round(q_f), dr.round(r_f), dr.round(s_f)
+        dq, dr_, ds = dr.abs(q - q_f), dr.abs(r - r_f), dr.abs(s - s_f)
+        fix_q = (dq > dr_) & (dq > ds)
+        fix_r = ~fix_q & (dr_ > ds)
+        q = dr.select(fix_q, -r - s, q)
+        r = dr.select(fix_r, -q - s, r)
+        active &= (dr.abs(q) <= N_RINGS) & (dr.abs(r) <= N_RINGS) & (dr.abs(q + r) <= N_RINGS)
+        index = mi.UInt32(q + N_RINGS) + (2 * N_RINGS + 1) * mi.UInt32(r + N_RINGS)
+        fibre = dr.gather(mi.Int32, self.lattice, index, active)
+        active &= fibre >= 0
+        fibre = dr.gather(mi.Int32, self.powered, mi.UInt32(dr.select(active, fibre, 0)), active)
+        active &= fibre >= 0
+        ox = tx - self.pitch * (q + 0.5 * r)
+        oy = ty - self.pitch * _SQRT3_2 * r
+        rho2 = (ox * ox + oy * oy) * self.inv_support2
+        return fibre, rho2, active & (rho2 < 1.0)
+
+    def intensity(self, direction: mi.Vector3f, wavelengths: mi.Spectrum, active: mi.Bool) -> mi.Spectrum:
+        """I(d, lambda) in W/(sr nm) for unit world directions leaving the projector centre.
+
+        I = S_i(lambda) f(rho) / (norm cos^3 theta), as ``Projector.intensity_w_per_sr_nm``.
+        """
+        fibre, rho2, active = self.nearest_beam(direction, active)
+        cos_theta = dr.dot(direction, self.axes[2])
+        profile = dr.square(1.0 - rho2) * self.inv_norm / (cos_theta * cos_theta * cos_theta)
+        row = mi.UInt32(dr.select(active, fibre, 0))
+        values = [_lerp_table(self.spectra, row, wavelengths[k], active) for k in range(4)]
+        return mi.Spectrum(*values) * dr.select(active, profile, 0.0)
+
+
+class ProjectorEmitter(mi.Emitter):
+    """The probe as one Mitsuba emitter: a point at the projector centre with 127 narrow beams."""
+
+    def __init__(self, props: mi.Properties, projector: Projector | None = None, rig: Rig | None = None):
+        super().__init__(props)
+        self.m_flags = mi.EmitterFlags.DeltaPosition
+        self.beams = BeamLattice(projector or Projector(), rig or Rig())
+
+    def sample_direction(self, it, sample, active=True):
+        ds = dr.zeros(mi.DirectionSample3f)
+        to_emitter = mi.Vector3f(self.beams.centre - it.p)
+        dist2 = dr.squared_norm(to_emitter)
+        ds.dist = dr.sqrt(dist2)
+        ds.d = to_emitter / ds.dist
+        ds.p = self.beams.centre
+        ds.time = it.time
+        ds.pdf = 1.0
+        ds.delta = True
+        ds.emitter = mi.EmitterPtr(self)
+        weight = self.beams.intensity(-ds.d, it.wavelengths, mi.Bool(active)) / dist2
+        return ds, weight
+
+    def pdf_direction(self, it, ds, active=True):
+        return mi.Float(0.0)
+
+    def eval(self, si, active=True):
+        return mi.Spectrum(0.0)  # a delta light cannot be hit
+
+    def sample_ray(self, time, sample1, sample2, sample3, active=True):
+        raise NotImplementedError("ProjectorEmitter supports camera-side integrators (path, volpath) only")
+
+    def to_string(self):
+        return "ProjectorEmitter[127 beams]"
+
+
+def register_plugins() -> None:
+    """Register ``slsim_projector`` (default probe and rig) with Mitsuba; idempotent."""
+    mi.register_emitter("slsim_projector", lambda props: ProjectorEmitter(props))
+
+
+# ------------------------------------------------------------------------------------------------
+# Scene assembly
+# ------------------------------------------------------------------------------------------------
+def _mitsuba_mesh(name: str, mesh, albedo: float, smooth: bool) -> mi.Mesh:
+    props = mi.Properties()
+    props["bsdf"] = mi.load_dict({"type": "twosided", "bsdf": {
+        "type": "diffuse", "reflectance": {"type": "uniform", "value": albedo}}})
+    m = mi.Mesh(name, len(mesh.vertices), len(mesh.faces), props=props, has_vertex_normals=smooth)
+    params = mi.traverse(m)
+    params["vertex_positions"] = mi.Float(np.asarray(mesh.vertices, dtype=np.float32).ravel())
+    params["faces"] = mi.UInt32(np.asarray(mesh.faces, dtype=np.uint32).ravel())
+    if smooth:
+        params["vertex_normals"] = mi.Float(np.asarray(mesh.vertex_normals, dtype=np.float32).ravel())
+    params.update()
+    return m
+
+
+def _spot_emitters(projector: Projector, rig: Rig) -> dict:
+    """The baseline: 127 built-in ``spot`` emitters with the same axes, spectra and beam size."""
+    emitters = {}
+    directions = projector.beam_direction @ rig.rotation.T
+    cutoff = float(np.degrees(np.arctan(projector.support_radius)))
+    keep = np.flatnonzero(projector.fibre_spectra_w_per_nm.max(axis=0) > 0)
+    grid = WAVELENGTH_GRID_NM[keep[0]:keep[-1] + 1:10]  # 1 nm is ample for the baseline
+    for i, d in enumerate(directions):
+        if projector.fibre_power_w[i] <= 0:
+            continue
+        values = np.interp(grid, WAVELENGTH_GRID_NM, projector.fibre_spectra_w_per_nm[i]) / projector.profile_norm
+        up = [0.0, 1.0, 0.0] if abs(d[1]) < 0.9 else [1.0, 0.0, 0.0]
+        emitters[f"spot{i:03d}"] = {
+            "type": "spot", "cutoff_angle": cutoff, "beam_width": 0.5 * cutoff,
+            "to_world": mi.ScalarTransform4f().look_at(origin=rig.centre_mm.tolist(),
+                                                       target=(rig.centre_mm + d).tolist(), up=up),
+            "intensity": {"type": "irregular", "wavelengths": ",".join(f"{w:.2f}" for w in grid),
+                          "values": ",".join(f"{v:.6g}" for v in values)},
+        }
+    return emitters
+
+
+def build_scene(scene: Scene, projector: Projector, settings: RenderSettings,
+                sensor: dict | None = None) -> tuple[mi.Scene, list]:
+    """The Mitsuba scene: meshes, the probe, the path integrator. Returns (scene, objects to keep alive)."""
+    keep_alive = []
+    d = {"type": "scene", "integrator": {"type": "path", "max_depth": settings.max_depth}}
+    for i, shape in enumerate(scene.shapes):
+        d[f"shape{i:02d}"] = _mitsuba_mesh(shape.name, shape.mesh, shape.albedo, shape.smooth)
+    if settings.emitter == "projector":
+        emitter = ProjectorEmitter(mi.Properties(), projector, scene.rig)
+        keep_alive.append(emitter)
+        d["projector"] = emitter
+    else:
+        d.update(_spot_emitters(projector, scene.rig))
+    if sensor is not None:
+        d["sensor"] = sensor
+    return mi.load_dict(d), keep_alive
+
+
+# ------------------------------------------------------------------------------------------------
+# The fibre-guided spectral estimator
+# ------------------------------------------------------------------------------------------------
+def _cumulative(mass: np.ndarray) -> np.ndarray:
+    """(R, NB) bin masses -> (R, NB + 1) normalised CDFs (exactly 0 and 1 at the ends)."""
+    cdf = np.concatenate([np.zeros((mass.shape[0], 1)), np.cumsum(mass, axis=1)], axis=1)
+    cdf /= np.where(cdf[:, -1:] > 0, cdf[:, -1:], 1.0)
+    cdf[:, -1] = np.where(cdf[:, -1] > 0, 1.0, 0.0)
+    return cdf
+
+
+def sampling_tables(projector: Projector, filter_set: FilterSet) -> tuple[np.ndarray, np.ndarray]:
+    """Piecewise-constant wavelength pdfs on the grid's bins: (128, NB) masses and (128, NB+1) CDFs.
+
+    Rows 0..126: each fibre's spectrum. Row 127, the defensive density: half the projector's total
+    emission, half the film's summed sensitivity, so every wavelength that can carry signal has p > 0.
+    """
+    def bin_mass(values: np.ndarray) -> np.ndarray:
+        return 0.5 * (values[..., 1:] + values[..., :-1]) * WAVELENGTH_STEP_NM
+
+    fibre_mass = bin_mass(projector.fibre_spectra_w_per_nm)
+    emission = fibre_mass.sum(axis=0)
+    film = bin_mass(filter_set.transmission.sum(axis=0))
+    defensive = 0.5 * emission / emission.sum() + 0.5 * film / film.sum()
+    mass = np.vstack([fibre_mass / np.maximum(fibre_mass.sum(axis=1, keepdims=True), 1e-300), defensive])
+    return mass, _cumulative(mass)
+
+
+def _lattice_generator(n: int) -> int:
+    """Generator of a rank-1 lattice with n points: the integer near n / golden ratio, coprime to n."""
+    g = max(1, round(n / 1.6180339887))
+    while np.gcd(g, n) != 1:
+        g += 1
+    return g
+
+
+class _FibreEstimator:
+    """The fibre-guided spectral estimator, run pass by pass over blocks of image rows.
+
+    Each camera ray is first intersected with the scene; if its primary hit lies inside a beam,
+    that beam's fibre spectrum gets (1 - defensive_fraction) of the wavelength mixture, the
+    defensive distribution the rest (all of it elsewhere). Conditional on the ray, the 4 stratified
+    wavelengths have a known pdf p, so L F_c / p is unbiased for every pixel and channel.
+    """
+
+    def __init__(self, mscene, camera, filter_set, projector, rig, settings):
+        self.mscene, self.camera, self.settings = mscene, camera, settings
+        self.beams = BeamLattice(projector, rig)
+        mass, cdf = sampling_tables(projector, filter_set)
+        self.mass = mi.Float(mass.astype(np.float32).ravel())
+        self.cdf = mi.Float(cdf.astype(np.float32).ravel())
+        self.filters = mi.Float(filter_set.transmission.astype(np.float32).ravel())
+        self.n_channels = filter_set.n_channels
+        self.integrator = mscene.integrator()
+
+    def _row_pdf(self, row: mi.UInt32, wavelength: mi.Float) -> mi.Float:
+        j = mi.UInt32(dr.clip(dr.floor((wavelength - WAVELENGTH_MIN_NM) / WAVELENGTH_STEP_NM), 0, _N_BINS - 1))
+        return dr.gather(mi.Float, self.mass, row * _N_BINS + j) / WAVELENGTH_STEP_NM
+
+    def _sample_row(self, row: mi.UInt32, u: mi.Float) -> mi.Float:
+        """Inverse-CDF sample of row ``row`` for uniform ``u`` (binary search over the bins)."""
+        base = row * (_N_BINS + 1)
+        j = mi.UInt32(0)
+        step = 1 << int(np.ceil(np.log2(_N_BINS)) - 1)
+        while step >= 1:
+            cand = j + step
+            ok = (cand < _N_BINS) & (dr.gather(mi.Float, self.cdf, base + cand, cand < _N_BINS) <= u)
+            j = dr.select(ok, cand, j)
+            step //= 2
+        lo = dr.gather(mi.Float, self.cdf, base + j)
+        hi = dr.gather(mi.Float, self.cdf, base + j + 1)
+        t = dr.clip((u - lo) / dr.maximum(hi - lo, 1e-30), 0.0, 1.0)
+        return WAVELENGTH_MIN_NM + WAVELENGTH_STEP_NM * (mi.Float(j) + t)
+
+    def _camera_rays(self, rows: slice, sampler) -> tuple[mi.UInt32, mi.Vector3f]:
+        """Per-lane pixel index (within the block) and unit ray direction, jittered rank-1 lattice."""
+        W, spp = self.camera.width_px, self.settings.spp
+        idx = dr.arange(mi.UInt32, (rows.stop - rows.start) * W * spp)
+        pix = idx // spp
+        k = idx - pix * spp
+        kg = k * _lattice_generator(spp)
+        jitter = sampler.next_2d()
+        sx = (mi.Float(k) + jitter.x) / spp               # stratified in x ...
+        sy = (mi.Float(kg - (kg // spp) * spp) + jitter.y) / spp  # ... and in y
+        K = self.camera.K
+        u_px = mi.Float(pix - (pix // W) * W) + sx - 0.5  # OpenCV convention: pixel centres at integers
+        v_px = mi.Float(pix // W + rows.start) + sy - 0.5
+        return pix, dr.normalize(mi.Vector3f((u_px - K[0, 2]) / K[0, 0], (v_px - K[1, 2]) / K[1, 1], 1.0))
+
+    def render_rows(self, rows: slice, pass_index: int) -> np.ndarray:
+        """(rows, W, C) float32 estimate for a block of image rows."""
+        s = self.settings
+        lanes = (rows.stop - rows.start) * self.camera.width_px * s.spp
+        sampler = mi.load_dict({"type": "independent"})
+        sampler.seed(s.seed * 7919 + pass_index, lanes)
+        _, direction = self._camera_rays(rows, sampler)
+        origin = mi.Point3f(0.0, 0.0, 0.0)
+        si = self.mscene.ray_intersect(mi.Ray3f(origin, direction))
+        fibre, _, lit = self.beams.nearest_beam(mi.Vector3f(si.p - self.beams.centre), si.is_valid())
+        w_fibre = dr.select(lit, 1.0 - s.defensive_fraction, 0.0)
+        w_def = 1.0 - w_fibre
+        r_fibre = mi.UInt32(dr.select(lit, fibre, _DEFENSIVE_ROW))
+        u0 = sampler.next_1d()
+        wavelengths, pdfs = [], []
+        for i in range(4):  # 4 stratified wavelengths per path (Mitsuba's spectral bundle)
+            ui = u0 + 0.25 * i
+            ui = dr.select(ui >= 1.0, ui - 1.0, ui)
+            from_fibre = ui < w_fibre
+            row = dr.select(from_fibre, r_fibre, mi.UInt32(_DEFENSIVE_ROW))
+            ur = dr.select(from_fibre, ui / dr.maximum(w_fibre, 1e-30), (ui - w_fibre) / w_def)
+            lam = self._sample_row(row, dr.clip(ur, 0.0, 0.99999994))
+            pdf = w_fibre * self._row_pdf(r_fibre, lam) + w_def * self._row_pdf(mi.UInt32(_DEFENSIVE_ROW), lam)
+            wavelengths.append(lam)
+            pdfs.append(pdf)
+        ray = mi.RayDifferential3f(mi.Ray3f(origin, direction, 0.0, mi.Spectrum(*wavelengths)))
+        L, _, _ = self.integrator.sample(self.mscene, sampler, ray, None, True)
+        weights = [dr.select(pdfs[i] > 0, L[i] / pdfs[i], 0.0) for i in range(4)]
+        totals = []
+        for c in range(self.n_channels):
+            total = mi.Float(0.0)
+            for i in range(4):
+                total += weights[i] * _lerp_table(self.filters, mi.UInt32(c), wavelengths[i], True)
+            totals.append(total)
+        dr.eval(*totals)  # one kernel for the paths and every channel, before the per-pixel reductions
+        channels = [dr.block_sum(total, s.spp) * (0.25 / s.spp) for total in totals]
+        dr.eval(*channels)
+        image = np.stack([np.asarray(ch, dtype=np.float32) for ch in channels], axis=-1)
+        return image.reshape(rows.stop - rows.start, self.camera.width_px, self.n_channels)
+
+
+def _film_sensor(camera: CameraConfig, filter_set: FilterSet, settings: RenderSettings) -> dict:
+    """Mitsuba perspective sensor + specfilm equivalent to ``camera`` (for the film estimator)."""
+    if any(camera.principal_offset_px):
+        raise ConfigError("camera.principal_offset_px: the 'film' estimator supports a centred principal "
+                          f"point only, got {camera.principal_offset_px}")
+    grid = WAVELENGTH_GRID_NM[::10]
+    film = {"type": "specfilm", "width": camera.width_px, "height": camera.height_px,
+            "component_format": "float32", "rfilter": {"type": "box"}}
+    for c, name in enumerate(filter_set.names):  # keys sort in band order: c00, c01, ...
+        film[f"c{c:02d}"] = {"type": "irregular", "wavelengths": ",".join(f"{w:.1f}" for w in grid),
+                             "values": ",".join(f"{v:.6g}" for v in filter_set.transmission[c, ::10])}
+    return {"type": "perspective", "fov_axis": "x", "fov": camera.hfov_deg,
+            "to_world": mi.ScalarTransform4f().scale([-1.0, -1.0, 1.0]),  # Mitsuba x-left/y-up -> OpenCV
+            "sampler": {"type": "independent", "sample_count": settings.spp}, "film": film}
+
+
+def render_image(scene: Scene, camera: CameraConfig, filter_set: FilterSet, projector: Projector,
+                 settings: RenderSettings, progress: Progress | None = None) -> np.ndarray:
+    """Render the SL image: (H, W, C) float32 band-integrated radiance, W/(mm^2 sr)."""
+    if not mi.variant():
+        raise RuntimeError("no Mitsuba variant is set: call slsim.backend.select_variant() first")
+    progress = progress or (lambda fraction, message: None)
+    if settings.spectral_sampling == "film":
+        mscene, keep = build_scene(scene, projector, settings, _film_sensor(camera, filter_set, settings))
+        progress(0.0, "rendering (film wavelength sampling)")
+        image = np.asarray(mi.render(mscene, spp=settings.spp, seed=settings.seed), dtype=np.float32)
+        progress(1.0, "rendered")
+        del keep
+        return image[..., :filter_set.n_channels]
+    if not mi.variant().startswith(("llvm", "cuda")):
+        raise ConfigError(f"render.spectral_sampling: 'fibre' needs a JIT variant (llvm/cuda), got "
+                          f"{mi.variant()!r}; install karellen-llvm-core or use spectral_sampling='film'")
+    mscene, keep = build_scene(scene, projector, settings)
+    estimator = _FibreEstimator(mscene, camera, filter_set, projector, scene.rig, settings)
+    H, W = camera.height_px, camera.width_px
+    rows_per_pass = max(1, min(H, settings.max_lanes_per_pass // (W * settings.spp)))
+    blocks = [slice(r, min(H, r + rows_per_pass)) for r in range(0, H, rows_per_pass)]
+    image = np.empty((H, W, filter_set.n_channels), dtype=np.float32)
+    for i, rows in enumerate(blocks):
+        progress(i / len(blocks), f"rendering rows {rows.start}-{rows.stop - 1} of {H}")
+        image[rows] = estimator.render_rows(rows, i)
+    progress(1.0, "rendered")
+    del keep
+    return image
+

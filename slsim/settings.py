@@ -1,0 +1,41 @@
+"""Render settings: how many samples, which estimator and emitter model (no Mitsuba import)."""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+from slsim.config import ConfigError
+
+SPECTRAL_ESTIMATORS = ("fibre", "film")
+EMITTER_MODELS = ("projector", "spots")
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    """How to render. Defaults: the fast, low-noise estimator with one indirect bounce."""
+
+    spp: int = 16
+    seed: int = 0
+    max_depth: int = 3                   # camera -> surface -> one interreflection (path vertices)
+    spectral_sampling: str = "fibre"     # one of SPECTRAL_ESTIMATORS
+    emitter: str = "projector"           # one of EMITTER_MODELS
+    defensive_fraction: float = 0.1      # share of wavelengths drawn from the defensive distribution
+    max_lanes_per_pass: int = 1 << 21    # bounds memory: ~2M paths in flight per pass
+
+    def __post_init__(self) -> None:
+        if isinstance(self.spp, bool) or not isinstance(self.spp, int) or self.spp < 1:
+            raise ConfigError(f"render.spp: expected an integer >= 1, got {self.spp!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 2**31:
+            raise ConfigError(f"render.seed: expected an integer in 0..2^31-1, got {self.seed!r}")
+        if not isinstance(self.max_depth, int) or self.max_depth < 2:
+            raise ConfigError(f"render.max_depth: expected an integer >= 2, got {self.max_depth!r}")
+        if self.spectral_sampling not in SPECTRAL_ESTIMATORS:
+            raise ConfigError(f"render.spectral_sampling: expected one of {SPECTRAL_ESTIMATORS}, "
+                              f"got {self.spectral_sampling!r}")
+        if self.emitter not in EMITTER_MODELS:
+            raise ConfigError(f"render.emitter: expected one of {EMITTER_MODELS}, got {self.emitter!r}")
+        if not 0 < self.defensive_fraction <= 1:
+            raise ConfigError(f"render.defensive_fraction: expected 0 < value <= 1, "
+                              f"got {self.defensive_fraction}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
