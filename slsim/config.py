@@ -5,6 +5,7 @@ the input without reading the code.
 """
 from __future__ import annotations
 
+import difflib
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -24,14 +25,15 @@ def check_keys(table: Mapping[str, Any], *, source: str, section: str,
     if not isinstance(table, Mapping):
         raise ConfigError(f"{where(source, section)}: expected a table, got {type(table).__name__}")
     prefix = f"{section}." if section else ""
+    known = set(required) | set(optional)
+    for key in table:  # unknown keys first: a misspelt key is also a missing one
+        if key not in known:
+            close = difflib.get_close_matches(str(key), sorted(known), n=1)
+            hint = f"did you mean {close[0]!r}?" if close else f"expected one of: {', '.join(sorted(known))}"
+            raise ConfigError(f"{where(source, prefix + str(key))}: unknown field ({hint})")
     for key in required:
         if key not in table:
             raise ConfigError(f"{where(source, prefix + key)}: required field is missing")
-    known = set(required) | set(optional)
-    for key in table:
-        if key not in known:
-            raise ConfigError(
-                f"{where(source, prefix + key)}: unknown field (expected one of: {', '.join(sorted(known))})")
 
 
 def as_float(value: Any, *, source: str, field: str, minimum: float | None = None,

@@ -297,17 +297,21 @@ class Projector:
         rho = np.linalg.norm(tangent - axial_to_xy(axial, self.angular_pitch), axis=-1) / self.support_radius
         return fibre, rho
 
-    def intensity_w_per_sr_nm(self, direction: np.ndarray) -> np.ndarray:
-        """Radiant intensity per nm, (N, 3) unit directions (projector frame) -> (N, L) W/(sr nm).
+    def beam_weight_per_sr(self, direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 3) unit directions (projector frame) -> (fibre id (N,), -1: none; weight (N,) 1/sr).
 
-        I(d, lambda) = S_i(lambda) f(rho) / (norm cos^3 theta): the cos^3 converts tangent-plane area
-        to solid angle, so each beam carries exactly its fibre's power.
+        I(d, lambda) = weight(d) S_i(lambda) with weight = f(rho) / (norm cos^3 theta): the cos^3
+        converts tangent-plane area to solid angle, so each beam carries exactly its fibre's power.
         """
         direction = np.asarray(direction, dtype=np.float64)
         cos_theta = direction[:, 2]
         forward = cos_theta > 0
-        tangent = direction[:, :2] / np.where(forward, cos_theta, 1.0)[:, None]
-        fibre, rho = self.nearest_beam(tangent)
-        weight = np.where(forward & (fibre >= 0),
-                          beam_profile(rho) / (self.profile_norm * np.where(forward, cos_theta, 1.0) ** 3), 0.0)
+        safe_cos = np.where(forward, cos_theta, 1.0)
+        fibre, rho = self.nearest_beam(direction[:, :2] / safe_cos[:, None])
+        weight = np.where(forward & (fibre >= 0), beam_profile(rho) / (self.profile_norm * safe_cos**3), 0.0)
+        return np.where(weight > 0, fibre, -1), weight
+
+    def intensity_w_per_sr_nm(self, direction: np.ndarray) -> np.ndarray:
+        """Radiant intensity per nm, (N, 3) unit directions (projector frame) -> (N, L) W/(sr nm)."""
+        fibre, weight = self.beam_weight_per_sr(direction)
         return weight[:, None] * self.fibre_spectra_w_per_nm[np.maximum(fibre, 0)]

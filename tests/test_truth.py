@@ -1,0 +1,87 @@
+"""Ground truth by ray casting: geometry checked against closed forms and OpenCV."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from slsim.camera import CameraConfig
+from slsim.scene import scene_from_dict
+from slsim.truth import SPOT_STATUS, pixel_truth, spot_truth, true_calibration
+from tests.conftest import SMALL_CAMERA, plane_scene
+
+def test_camera_projection_agrees_with_opencv():
+    camera = CameraConfig(principal_offset_px=(3.25, -1.5))
+    rng = np.random.default_rng(1)
+    points = rng.uniform([-60, -40, 60], [60, 40, 200], size=(500, 3))
+    ours = camera.project(points)
+    cv, _ = cv2.projectPoints(points, np.zeros(3), np.zeros(3), camera.K, np.zeros(5))
+    # 1e-6 px: both are the same double-precision pinhole formula
+    np.testing.assert_allclose(ours, cv.reshape(-1, 2), atol=1e-6)
+    np.testing.assert_allclose(camera.pixel_rays(ours), points / np.linalg.norm(points, axis=1, keepdims=True),
+                               atol=1e-12)
+
+
+def test_spot_truth_on_a_plane_matches_closed_form(projector):
+    scene = plane_scene(z_mm=100.0)
+    spots = spot_truth(scene, SMALL_CAMERA, projector)
+    centre = scene.rig.centre_mm
+    directions = projector.beam_direction @ scene.rig.rotation.T
+    t = (100.0 - centre[2]) / directions[:, 2]
+    expected = centre + t[:, None] * directions
+    # float64 refinement of the float32 ray cast: exact to rounding
+    np.testing.assert_allclose(spots.hit_mm, expected, atol=1e-9)
+    np.testing.assert_allclose(spots.range_mm, t)
+    np.testing.assert_allclose(np.cos(np.radians(spots.incidence_deg)), directions[:, 2], atol=1e-12)
+    assert np.all(spots.status == SPOT_STATUS.index("visible"))
+
+
+def test_occlusion_and_outside_image_are_reported(projector):
+    # a ball between camera and plane hides part of the pattern from the camera; the probe, 50 mm to
+    # the side, still lights the plane behind it (parallax)
+    centre, radius = np.array([20.0, 0.0, 70.0]), 6.0
+    scene = scene_from_dict({"name": "occluder", "shape": [
+        {"type": "plane", "center_mm": [0.0, 0.0, 100.0], "normal": [0.0, 0.0, -1.0], "size_mm": [400.0, 400.0],
+         "albedo": 0.8},
+        {"type": "sphere", "center_mm": centre.tolist(), "radius_mm": radius, "albedo": 0.5}]}, source="t")
+    spots = spot_truth(scene, SMALL_CAMERA, projector)
+    occluded = spots.status == SPOT_STATUS.index("occluded")
+    assert occluded.sum() >= 3
+    # closed form: the camera ray to an occluded spot passes the ball's centre closer than its radius
+    # (0.1 mm margin for the icosphere's facets), and to a visible spot on the plane it does not
+    direction = spots.hit_mm / np.linalg.norm(spots.hit_mm, axis=1, keepdims=True)
+    miss_distance = np.linalg.norm(np.cross(direction, centre), axis=1)
+    on_plane = np.isclose(spots.hit_mm[:, 2], 100.0)
+    assert np.all(miss_distance[occluded] < radius)
+    assert np.all(miss_distance[on_plane & ~occluded] > radius - 0.1)
+    narrow = CameraConfig(width_px=256, height_px=192, hfov_deg=30.0)
+    outside = spot_truth(plane_scene(), narrow, projector).status == SPOT_STATUS.index("outside_image")
+    assert outside.sum() > 10
+    assert np.all(~narrow.in_image(narrow.project(spot_truth(plane_scene(), narrow, projector).hit_mm[outside])))
+
+
+def test_pixel_truth_depth_normal_and_labels(projector):
+    scene = plane_scene(z_mm=120.0)
+    pixels = pixel_truth(scene, SMALL_CAMERA, projector)
+    spots = spot_truth(scene, SMALL_CAMERA, projector)
+    assert np.allclose(pixels.depth_mm, 120.0, atol=1e-3)  # float32 ray casting
+    np.testing.assert_allclose(pixels.normal.reshape(-1, 3), np.broadcast_to([0.0, 0.0, -1.0], (pixels.label.size, 3)),
+                               atol=1e-6)
+    # the pixel containing each spot centre carries that spot's label
+    u, v = np.round(spots.uv_px).astype(int).T
+    np.testing.assert_array_equal(pixels.label[v, u], np.arange(127))
+    # each spot's labelled area is about the beam footprint: pi R^2 at range, in pixels
+    area_px = np.bincount(pixels.label[pixels.label >= 0], minlength=127)
+    footprint_mm = projector.support_radius * spots.range_mm / np.cos(np.radians(spots.incidence_deg)) ** 0.5
+    mm_per_px = 120.0 / SMALL_CAMERA.focal_px
+    np.testing.assert_allclose(area_px, np.pi * (footprint_mm / mm_per_px) ** 2, rtol=0.35)
+
+
+def test_true_calibration_rays_pass_through_the_spots(projector):
+    scene = plane_scene()
+    calib = true_calibration(SMALL_CAMERA, projector, scene)
+    spots = spot_truth(scene, SMALL_CAMERA, projector)
+    centre, rays = np.array(calib["projector_centre_mm"]), np.array(calib["ray_direction"])
+    offset = spots.hit_mm - centre
+    # each spot lies on its ray: the cross product of ray and offset vanishes
+    np.testing.assert_allclose(np.linalg.norm(np.cross(rays, offset), axis=1), 0.0, atol=1e-9)
+    np.testing.assert_allclose(np.array(calib["K"]), SMALL_CAMERA.K)
