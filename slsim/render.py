@@ -250,9 +250,9 @@ class _FibreEstimator:
     """The fibre-guided spectral estimator, run pass by pass over blocks of image rows.
 
     Each camera ray is first intersected with the scene; if its primary hit lies inside a beam,
-    that beam's fibre spectrum gets (1 - defensive_fraction) of the wavelength mixture, the
-    defensive distribution the rest (all of it elsewhere). Conditional on the ray, the 4 stratified
-    wavelengths have a known pdf p, so L F_c / p is unbiased for every pixel and channel.
+    4 - defensive_wavelengths of its 4 wavelengths are drawn from that beam's fibre spectrum and
+    the rest from the defensive density (all 4 elsewhere). Conditional on the ray the mixture pdf p
+    is known, so L F_c / p is unbiased for every pixel and channel.
     """
 
     def __init__(self, mscene, camera, filter_set, projector, rig, settings):
@@ -309,19 +309,23 @@ class _FibreEstimator:
         origin = mi.Point3f(0.0, 0.0, 0.0)
         si = self.mscene.ray_intersect(mi.Ray3f(origin, direction))
         fibre, _, lit = self.beams.nearest_beam(mi.Vector3f(si.p - self.beams.centre), si.is_valid())
-        w_fibre = dr.select(lit, 1.0 - s.defensive_fraction, 0.0)
-        w_def = 1.0 - w_fibre
+        # deterministic mixture (Veach's balance heuristic with fixed counts): of the 4 wavelengths,
+        # n_fibre come from the lighting fibre's spectrum and the rest from the defensive density;
+        # every sample is weighted by the mixture pdf, so the in-band count does not fluctuate
+        n_fibre = 4 - s.defensive_wavelengths
+        share = dr.select(lit, n_fibre / 4.0, 0.0)
         r_fibre = mi.UInt32(dr.select(lit, fibre, _DEFENSIVE_ROW))
-        u0 = sampler.next_1d()
+        u_fibre, u_defensive = sampler.next_1d(), sampler.next_1d()
         wavelengths, pdfs = [], []
-        for i in range(4):  # 4 stratified wavelengths per path (Mitsuba's spectral bundle)
-            ui = u0 + 0.25 * i
-            ui = dr.select(ui >= 1.0, ui - 1.0, ui)
-            from_fibre = ui < w_fibre
-            row = dr.select(from_fibre, r_fibre, mi.UInt32(_DEFENSIVE_ROW))
-            ur = dr.select(from_fibre, ui / dr.maximum(w_fibre, 1e-30), (ui - w_fibre) / w_def)
-            lam = self._sample_row(row, dr.clip(ur, 0.0, 0.99999994))
-            pdf = w_fibre * self._row_pdf(r_fibre, lam) + w_def * self._row_pdf(mi.UInt32(_DEFENSIVE_ROW), lam)
+        for i in range(4):
+            from_fibre = lit & (i < n_fibre)
+            # stratified within each group of wavelengths
+            u = dr.select(from_fibre, (u_fibre + i) / n_fibre if n_fibre else u_fibre,
+                          (u_defensive + dr.select(lit, i - n_fibre, i)) / dr.select(lit, 4 - n_fibre, 4))
+            u = dr.select(u >= 1.0, u - 1.0, u)
+            lam = self._sample_row(dr.select(from_fibre, r_fibre, mi.UInt32(_DEFENSIVE_ROW)),
+                                   dr.clip(u, 0.0, 0.99999994))
+            pdf = share * self._row_pdf(r_fibre, lam) + (1.0 - share) * self._row_pdf(mi.UInt32(_DEFENSIVE_ROW), lam)
             wavelengths.append(lam)
             pdfs.append(pdf)
         ray = mi.RayDifferential3f(mi.Ray3f(origin, direction, 0.0, mi.Spectrum(*wavelengths)))

@@ -18,7 +18,7 @@ class RenderSettings:
     max_depth: int = 3                   # camera -> surface -> one interreflection (path vertices)
     spectral_sampling: str = "fibre"     # one of SPECTRAL_ESTIMATORS
     emitter: str = "projector"           # one of EMITTER_MODELS
-    defensive_fraction: float = 0.1      # share of wavelengths drawn from the defensive distribution
+    defensive_wavelengths: int = 1       # of the 4 wavelengths per path, drawn from the defensive density
     max_lanes_per_pass: int = 1 << 21    # bounds memory: ~2M paths in flight per pass
 
     def __post_init__(self) -> None:
@@ -33,9 +33,9 @@ class RenderSettings:
                               f"got {self.spectral_sampling!r}")
         if self.emitter not in EMITTER_MODELS:
             raise ConfigError(f"render.emitter: expected one of {EMITTER_MODELS}, got {self.emitter!r}")
-        if not 0 < self.defensive_fraction <= 1:
-            raise ConfigError(f"render.defensive_fraction: expected 0 < value <= 1, "
-                              f"got {self.defensive_fraction}")
+        if self.defensive_wavelengths not in (1, 2, 3, 4):  # >= 1 keeps interreflections unbiased
+            raise ConfigError(f"render.defensive_wavelengths: expected 1, 2, 3 or 4, "
+                              f"got {self.defensive_wavelengths!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
