@@ -13,6 +13,10 @@ spot's peak, channels carrying >= 10 % of the pixel's strongest channel), the re
 Equal-time comparison: noise^2 x time is constant for an unbiased Monte Carlo estimator, so
 efficiency = 1 / (noise^2 x time) and the equal-time noise ratio is sqrt(efficiency ratio).
 
+Indirect noise: the same measure over pixels lit only by interreflections (more than 2 px from
+any beam-lit pixel, radiance >= 1 % of a typical spot core): where fireflies from fibres outside a pixel's sampling
+distribution show up on curved scenes.
+
 Each (scene, camera, method) group runs in its own process so its peak resident memory is its own.
 
     .venv/bin/python benchmarks/render_noise.py [--quick] [--out benchmarks/results/render_noise.json]
@@ -45,6 +49,19 @@ def _spot_mask(reference: np.ndarray, label: np.ndarray) -> np.ndarray:
     return core[..., None] & significant
 
 
+def _indirect_mask(reference: np.ndarray, label: np.ndarray, spot_mask: np.ndarray) -> np.ndarray:
+    """(H, W, C) bool: pixels lit only by interreflection, >= 1 % of a typical spot core.
+
+    "Only" = more than 2 px from any pixel whose centre a beam lights (so partly covered spot-edge
+    pixels do not count); on the plane there are none.
+    """
+    from scipy.ndimage import binary_dilation
+
+    level = 0.01 * np.median(reference[spot_mask])
+    far = ~binary_dilation(label >= 0, iterations=2)
+    return far[..., None] & (reference.sum(axis=2, keepdims=True) >= level) & (reference >= 0.1 * level)
+
+
 def _noise(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> tuple[float, float]:
     diff, mean = (a - b)[mask], 0.5 * (a + b)[mask]
     rms = float(np.sqrt(np.mean(diff**2) / 2) / np.mean(mean))
@@ -73,10 +90,14 @@ def run_group(scene_name: str, camera_name: str, method: str, spp_list: tuple[in
     label = pixel_truth(scene, camera, projector).label
     reference = render_image(scene, camera, filters, projector, RenderSettings(spp=64, seed=999))
     mask = _spot_mask(reference, label)
+    indirect = _indirect_mask(reference, label, mask)
     estimator, emitter = {"fibre": ("fibre", "projector"), "film": ("film", "projector"),
                           "spots": ("film", "spots")}[method]
-    render = lambda spp, seed: render_image(scene, camera, filters, projector, RenderSettings(
-        spp=spp, seed=seed, spectral_sampling=estimator, emitter=emitter))
+
+    def render(spp: int, seed: int) -> np.ndarray:
+        return render_image(scene, camera, filters, projector, RenderSettings(
+            spp=spp, seed=seed, spectral_sampling=estimator, emitter=emitter))
+
     render(1, 0)  # compile the kernels once; the timings below are warm
     rows = []
     for spp in spp_list:
@@ -86,8 +107,10 @@ def run_group(scene_name: str, camera_name: str, method: str, spp_list: tuple[in
         b = render(spp, 2)
         rms, robust = _noise(a, b, mask)
         bias = float(np.mean(0.5 * (a + b)[mask]) / np.mean(reference[mask]) - 1)
-        rows.append({"spp": spp, "seconds": seconds, "noise": rms, "noise_robust": robust,
-                     "mean_vs_reference": bias})
+        row = {"spp": spp, "seconds": seconds, "noise": rms, "noise_robust": robust, "mean_vs_reference": bias}
+        if indirect.any():
+            row["noise_indirect"], row["noise_indirect_robust"] = _noise(a, b, indirect)
+        rows.append(row)
     return {"scene": scene_name, "camera": camera_name, "method": method, "width": width, "height": height,
             "rows": rows, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
@@ -121,12 +144,13 @@ def main() -> None:
                 out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
                 groups.append(json.loads(out.strip().splitlines()[-1]))
     print(f"\n{'scene':7} {'cam':4} {'method':6} {'spp':>4} {'time s':>7} {'noise':>7} {'robust':>7} "
-          f"{'mean err':>8} {'RSS MB':>7}")
+          f"{'mean err':>8} {'indirect':>9} {'RSS MB':>7}")
     for g in groups:
         for r in g["rows"]:
+            indirect = f"{100 * r['noise_indirect']:8.1f}%" if "noise_indirect" in r else f"{'-':>9}"
             print(f"{g['scene']:7} {g['camera']:4} {g['method']:6} {r['spp']:4d} {r['seconds']:7.2f} "
                   f"{100 * r['noise']:6.1f}% {100 * r['noise_robust']:6.1f}% {100 * r['mean_vs_reference']:+7.1f}% "
-                  f"{g['peak_rss_mb']:7.0f}")
+                  f"{indirect} {g['peak_rss_mb']:7.0f}")
     summary = []
     print("\nequal-time noise ratio (baseline noise / fibre noise at the same render time):")
     for scene in ("plane", "sphere"):
@@ -155,7 +179,7 @@ def _plot(groups: list[dict], path: Path) -> None:
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
     styles = {"fibre": "o-", "film": "s--", "spots": "^:"}
-    for ax, scene in zip(axes, ("plane", "sphere")):
+    for ax, scene in zip(axes, ("plane", "sphere"), strict=True):
         for g in (g for g in groups if g["scene"] == scene):
             t = [r["seconds"] for r in g["rows"]]
             n = [100 * r["noise"] for r in g["rows"]]

@@ -59,7 +59,7 @@ def _write_csv(path: Path, table: dict[str, np.ndarray]) -> None:
     with path.open("w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(table)
-        for row in zip(*table.values()):
+        for row in zip(*table.values(), strict=True):
             writer.writerow([f"{v:.6f}" if isinstance(v, (float, np.floating)) else v for v in row])
 
 

@@ -35,7 +35,7 @@ def draw_labels(picture: np.ndarray, uv_px: np.ndarray, labels: np.ndarray) -> n
     """Copy of an (H, W, 3) uint8 picture with each label (N,) written at its (N, 2) position."""
     out = np.ascontiguousarray(picture.copy())
     scale = max(0.3, picture.shape[1] / 2400)
-    for (u, v), text in zip(uv_px, labels):
+    for (u, v), text in zip(uv_px, labels, strict=True):
         if not (np.isfinite(u) and np.isfinite(v)):
             continue
         centre = (int(round(u)), int(round(v)))

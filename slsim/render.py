@@ -29,7 +29,7 @@ import numpy as np
 from slsim.camera import CameraConfig
 from slsim.config import ConfigError
 from slsim.filters import FilterSet
-from slsim.grid import WAVELENGTH_GRID_NM, WAVELENGTH_MIN_NM, WAVELENGTH_STEP_NM, integrate
+from slsim.grid import WAVELENGTH_GRID_NM, WAVELENGTH_MIN_NM, WAVELENGTH_STEP_NM
 from slsim.projector import N_RINGS, Projector
 from slsim.scene import Rig, Scene
 from slsim.settings import RenderSettings
@@ -352,7 +352,7 @@ def _film_sensor(camera: CameraConfig, filter_set: FilterSet, settings: RenderSe
     grid = WAVELENGTH_GRID_NM[::10]
     film = {"type": "specfilm", "width": camera.width_px, "height": camera.height_px,
             "component_format": "float32", "rfilter": {"type": "box"}}
-    for c, name in enumerate(filter_set.names):  # keys sort in band order: c00, c01, ...
+    for c in range(filter_set.n_channels):  # keys sort in band order: c00, c01, ...
         film[f"c{c:02d}"] = {"type": "irregular", "wavelengths": ",".join(f"{w:.1f}" for w in grid),
                              "values": ",".join(f"{v:.6g}" for v in filter_set.transmission[c, ::10])}
     return {"type": "perspective", "fov_axis": "x", "fov": camera.hfov_deg,

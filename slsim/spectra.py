@@ -167,7 +167,8 @@ def load_csv_spectra(path: str | Path, columns: Sequence[str] | None = None) -> 
         fields = [field.strip() for field in line.split(",")]
         if len(fields) != len(header):
             raise SpectraFormatError(path, f"line {number}", f"{len(header)} comma-separated values", len(fields))
-        rows.append([_parse_number(path, f"line {number}, column {col}", field) for col, field in zip(header, fields)])
+        rows.append([_parse_number(path, f"line {number}, column {col}", field)
+                     for col, field in zip(header, fields, strict=True)])
     data = np.array(rows).reshape(-1, len(header))
     if len(data) < 2:
         raise SpectraFormatError(path, "data rows", "at least 2", len(data))

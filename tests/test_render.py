@@ -40,7 +40,8 @@ def _analytic_plane_image(scene, camera, filter_set, projector, rows, cols, sub=
     d = to_point / r[:, None]
     fibre, weight = projector.beam_weight_per_sr(d @ scene.rig.rotation)
     cos_incidence = np.abs(d @ normal)
-    band = np.trapezoid(projector.fibre_spectra_w_per_nm[:, None, :] * filter_set.transmission[None], WAVELENGTH_GRID_NM)
+    band = np.trapezoid(projector.fibre_spectra_w_per_nm[:, None, :] * filter_set.transmission[None],
+                        WAVELENGTH_GRID_NM)
     L = shape.albedo / np.pi * (weight * cos_incidence / r**2)[:, None] * band[np.maximum(fibre, 0)]
     return L.reshape(len(rows), sub * sub, -1).mean(axis=1), cos_incidence
 
@@ -73,8 +74,9 @@ def test_channel_responses_match_colour_science_integrals(flat, projector, ms8):
     filters = ms8.to_msds()
     for fibre in np.flatnonzero(spots.status == 0):
         sd = colour.SpectralDistribution(projector.fibre_spectra_w_per_nm[fibre], WAVELENGTH_GRID_NM)
-        expected = np.array([np.trapezoid((sd * colour.SpectralDistribution(filters.values[:, c], filters.wavelengths)).values,
-                                          sd.wavelengths) for c in range(ms8.n_channels)])
+        products = [sd * colour.SpectralDistribution(filters.values[:, c], filters.wavelengths)
+                    for c in range(ms8.n_channels)]
+        expected = np.array([np.trapezoid(product.values, product.wavelengths) for product in products])
         got = image[pixels.label == fibre].sum(axis=0)
         expected, got = expected / expected.max(), got / got.max()
         # 1 % of the strongest channel (the bound); a fibre's band is flat inside a pixel
