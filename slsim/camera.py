@@ -1,7 +1,16 @@
-"""Pinhole geometry of the endoscope camera (OpenCV conventions, camera frame = world frame).
+"""Geometric optics of the endoscope camera (OpenCV conventions, camera frame = world frame).
 
 Camera frame: x right, y down, z forward (the optical axis), mm. Pixel coordinates (u, v) follow
 OpenCV: the centre of pixel (i, j) is at (u, v) = (i, j), so the image spans u in [-0.5, W - 0.5].
+Lens distortion is Brown-Conrady with OpenCV's coefficient order (k1, k2, p1, p2, k3): a point
+with normalised coordinates (x, y) = (X/Z, Y/Z) is imaged at
+
+    r^2 = x^2 + y^2,  s = 1 + k1 r^2 + k2 r^4 + k3 r^6
+    x_d = x s + 2 p1 x y + p2 (r^2 + 2 x^2),  y_d = y s + p1 (r^2 + 2 y^2) + 2 p2 x y
+    u = fx x_d + cx,  v = fy y_d + cy
+
+Vignetting (relative illumination at the sensor) is the natural cos^4 law of the chief ray angle
+times an optional even polynomial 1 + v2 r_d^2 + v4 r_d^4 in normalised distorted radius.
 """
 from __future__ import annotations
 
@@ -11,16 +20,21 @@ import numpy as np
 
 from slsim.config import ConfigError
 
+UNDISTORT_ITERATIONS = 30  # fixed-point iterations of the inverse; converges to ~1e-12 for |k1| < 0.5
+
 
 @dataclass(frozen=True)
 class CameraConfig:
-    """Sensor and lens of the SL camera. Defaults: the paper's CCD behind a rigid endoscope."""
+    """Sensor geometry and lens of the SL camera. Defaults: the paper's CCD behind a rigid endoscope."""
 
     width_px: int = 1024              # (paper) Sony ICX204AK class CCD, 1024 x 768
     height_px: int = 768
     pixel_pitch_um: float = 4.65      # (paper sensor) 4.65 um square pixels
     hfov_deg: float = 60.0            # modelled: rigid endoscope optics, horizontal field of view
     principal_offset_px: tuple[float, float] = (0.0, 0.0)  # principal point minus image centre
+    distortion: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)  # k1 k2 p1 p2 k3
+    vignetting_cos4: bool = True      # natural cos^4 fall-off of illumination (thin-lens law)
+    vignetting_poly: tuple[float, float] = (0.0, 0.0)  # v2, v4: extra (mechanical) vignetting
 
     def __post_init__(self) -> None:
         for name in ("width_px", "height_px"):
@@ -31,7 +45,11 @@ class CameraConfig:
             raise ConfigError(f"camera.pixel_pitch_um: expected a positive number, got {self.pixel_pitch_um}")
         if not 1.0 <= self.hfov_deg <= 170.0:
             raise ConfigError(f"camera.hfov_deg: expected 1..170 degrees, got {self.hfov_deg}")
-        object.__setattr__(self, "principal_offset_px", tuple(float(v) for v in self.principal_offset_px))
+        for name, length in (("principal_offset_px", 2), ("distortion", 5), ("vignetting_poly", 2)):
+            value = getattr(self, name)
+            if len(value) != length:
+                raise ConfigError(f"camera.{name}: expected {length} numbers, got {value!r}")
+            object.__setattr__(self, name, tuple(float(v) for v in value))
 
     @property
     def focal_px(self) -> float:
@@ -49,18 +67,47 @@ class CameraConfig:
         cy = 0.5 * self.height_px - 0.5 + self.principal_offset_px[1]
         return np.array([[self.focal_px, 0.0, cx], [0.0, self.focal_px, cy], [0.0, 0.0, 1.0]])
 
+    @property
+    def has_distortion(self) -> bool:
+        return any(self.distortion)
+
+    def distort(self, xy: np.ndarray) -> np.ndarray:
+        """(N, 2) normalised undistorted coordinates -> (N, 2) normalised distorted coordinates."""
+        k1, k2, p1, p2, k3 = self.distortion
+        x, y = xy[:, 0], xy[:, 1]
+        r2 = x * x + y * y
+        s = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        return np.column_stack([x * s + 2 * p1 * x * y + p2 * (r2 + 2 * x * x),
+                                y * s + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y])
+
+    def undistort(self, xy_d: np.ndarray) -> np.ndarray:
+        """(N, 2) normalised distorted -> undistorted coordinates (fixed-point inverse, as OpenCV)."""
+        if not self.has_distortion:
+            return np.array(xy_d, dtype=np.float64)
+        k1, k2, p1, p2, k3 = self.distortion
+        xd, yd = xy_d[:, 0], xy_d[:, 1]
+        x, y = xd.copy(), yd.copy()
+        for _ in range(UNDISTORT_ITERATIONS):
+            r2 = x * x + y * y
+            s = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            x, y = ((xd - 2 * p1 * x * y - p2 * (r2 + 2 * x * x)) / s,
+                    (yd - p1 * (r2 + 2 * y * y) - 2 * p2 * x * y) / s)
+        return np.column_stack([x, y])
+
     def project(self, points_mm: np.ndarray) -> np.ndarray:
         """(N, 3) camera-frame points -> (N, 2) pixel coordinates (u, v); NaN behind the camera."""
         p = np.asarray(points_mm, dtype=np.float64)
         z = np.where(p[:, 2] > 0, p[:, 2], np.nan)
+        xy_d = self.distort(p[:, :2] / z[:, None])
         K = self.K
-        return np.column_stack([K[0, 0] * p[:, 0] / z + K[0, 2], K[1, 1] * p[:, 1] / z + K[1, 2]])
+        return np.column_stack([K[0, 0] * xy_d[:, 0] + K[0, 2], K[1, 1] * xy_d[:, 1] + K[1, 2]])
 
     def pixel_rays(self, uv: np.ndarray) -> np.ndarray:
         """(N, 2) pixel coordinates -> (N, 3) unit ray directions in the camera frame."""
         K = self.K
-        d = np.column_stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1],
-                             np.ones(len(uv))])
+        xy_d = np.column_stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1]])
+        xy = self.undistort(xy_d)
+        d = np.column_stack([xy, np.ones(len(uv))])
         return d / np.linalg.norm(d, axis=1, keepdims=True)
 
     def in_image(self, uv: np.ndarray) -> np.ndarray:
@@ -68,7 +115,22 @@ class CameraConfig:
         return ((uv[:, 0] >= -0.5) & (uv[:, 0] < self.width_px - 0.5)
                 & (uv[:, 1] >= -0.5) & (uv[:, 1] < self.height_px - 0.5))
 
+    def relative_illumination(self) -> np.ndarray:
+        """(H, W) float32 vignetting factor at each pixel centre (1 on the optical axis)."""
+        v, u = np.mgrid[0:self.height_px, 0:self.width_px]
+        uv = np.column_stack([u.ravel(), v.ravel()]).astype(np.float64)
+        factor = np.ones(len(uv))
+        if self.vignetting_cos4:
+            factor *= self.pixel_rays(uv)[:, 2] ** 4
+        v2, v4 = self.vignetting_poly
+        if v2 or v4:
+            K = self.K
+            r2 = ((uv[:, 0] - K[0, 2]) / K[0, 0]) ** 2 + ((uv[:, 1] - K[1, 2]) / K[1, 1]) ** 2
+            factor *= 1.0 + r2 * (v2 + r2 * v4)
+        return factor.reshape(self.height_px, self.width_px).astype(np.float32)
+
     def to_dict(self) -> dict:
         d = asdict(self)
-        d["principal_offset_px"] = list(self.principal_offset_px)
+        for name in ("principal_offset_px", "distortion", "vignetting_poly"):
+            d[name] = list(getattr(self, name))
         return d

@@ -84,10 +84,8 @@ def render_record(record: dict, *, progress: Progress | None = None) -> Frame:
     """Render a frame again from its record (``frame.record``)."""
     projector_cfg = dict(record["projector"])
     projector_cfg["damaged_fibres"] = tuple(tuple(p) for p in projector_cfg.get("damaged_fibres", ()))
-    camera_cfg = dict(record["camera"])
-    camera_cfg["principal_offset_px"] = tuple(camera_cfg["principal_offset_px"])
     return make_frame(scene_from_dict(record["scene"], source="frame record: scene"),
-                      CameraConfig(**camera_cfg), _filter_from_record(record["filter_set"]),
+                      CameraConfig(**record["camera"]), _filter_from_record(record["filter_set"]),
                       Projector(ProjectorConfig(**projector_cfg)), RenderSettings(**record["render"]),
                       variant=record["variant"], progress=progress)
 

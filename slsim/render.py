@@ -26,7 +26,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from slsim.camera import CameraConfig
+from slsim.camera import UNDISTORT_ITERATIONS, CameraConfig
 from slsim.config import ConfigError
 from slsim.filters import FilterSet
 from slsim.grid import WAVELENGTH_GRID_NM, WAVELENGTH_MIN_NM, WAVELENGTH_STEP_NM
@@ -238,6 +238,20 @@ def sampling_tables(projector: Projector, filter_set: FilterSet) -> tuple[np.nda
     return mass, _cumulative(mass)
 
 
+def _undistort(camera: CameraConfig, xd: mi.Float, yd: mi.Float) -> tuple[mi.Float, mi.Float]:
+    """Normalised distorted -> undistorted coordinates: the fixed-point inverse of CameraConfig.undistort."""
+    if not camera.has_distortion:
+        return xd, yd
+    k1, k2, p1, p2, k3 = camera.distortion
+    x, y = mi.Float(xd), mi.Float(yd)
+    for _ in range(UNDISTORT_ITERATIONS):
+        r2 = x * x + y * y
+        inv_s = 1.0 / (1.0 + r2 * (k1 + r2 * (k2 + r2 * k3)))
+        x, y = ((xd - 2 * p1 * x * y - p2 * (r2 + 2 * x * x)) * inv_s,
+                (yd - p1 * (r2 + 2 * y * y) - 2 * p2 * x * y) * inv_s)
+    return x, y
+
+
 def _lattice_generator(n: int) -> int:
     """Generator of a rank-1 lattice with n points: the integer near n / golden ratio, coprime to n."""
     g = max(1, round(n / 1.6180339887))
@@ -297,7 +311,8 @@ class _FibreEstimator:
         K = self.camera.K
         u_px = mi.Float(pix - (pix // W) * W) + sx - 0.5  # OpenCV convention: pixel centres at integers
         v_px = mi.Float(pix // W + rows.start) + sy - 0.5
-        return pix, dr.normalize(mi.Vector3f((u_px - K[0, 2]) / K[0, 0], (v_px - K[1, 2]) / K[1, 1], 1.0))
+        x, y = _undistort(self.camera, (u_px - K[0, 2]) / K[0, 0], (v_px - K[1, 2]) / K[1, 1])
+        return pix, dr.normalize(mi.Vector3f(x, y, 1.0))
 
     def render_rows(self, rows: slice, pass_index: int) -> np.ndarray:
         """(rows, W, C) float32 estimate for a block of image rows."""
@@ -346,6 +361,8 @@ class _FibreEstimator:
 
 def _film_sensor(camera: CameraConfig, filter_set: FilterSet, settings: RenderSettings) -> dict:
     """Mitsuba perspective sensor + specfilm equivalent to ``camera`` (for the film estimator)."""
+    if camera.has_distortion:
+        raise ConfigError(f"camera.distortion: the 'film' estimator renders a plain pinhole, got {camera.distortion}")
     if any(camera.principal_offset_px):
         raise ConfigError("camera.principal_offset_px: the 'film' estimator supports a centred principal "
                           f"point only, got {camera.principal_offset_px}")

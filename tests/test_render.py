@@ -125,3 +125,25 @@ def test_fibre_estimator_is_unbiased_against_film_sampling(variant, projector):
     film = _render(scene, camera, rgb, projector, spp=4096, seed=5, spectral_sampling="film").sum(axis=(0, 1))
     # film sampling is ~20x noisier; at 4096 spp its channel sums are good to ~1 %, so 3 % is safe
     np.testing.assert_allclose(ours, film, rtol=0.03)
+
+
+def test_distorted_camera_spots_land_on_the_distorted_projection(variant, projector, ms8):
+    """The renderer inverts Brown-Conrady per ray: centroids follow the truth's distorted projection."""
+    from slsim.camera import CameraConfig
+
+    camera = CameraConfig(width_px=256, height_px=192, distortion=(-0.28, 0.09, 1.2e-3, -8e-4, -0.012))
+    scene = plane_scene()
+    image = _render(scene, camera, ms8, projector, spp=64, seed=8).sum(axis=2)
+    spots, pixels = spot_truth(scene, camera, projector), pixel_truth(scene, camera, projector)
+    v, u = np.mgrid[0:image.shape[0], 0:image.shape[1]]
+    errors = []
+    for fibre in np.flatnonzero(spots.status == 0):
+        m = pixels.label == fibre
+        w = image[m]
+        errors.append(np.hypot((u[m] * w).sum() / w.sum() - spots.uv_px[fibre, 0],
+                               (v[m] * w).sum() / w.sum() - spots.uv_px[fibre, 1]))
+    undistorted = CameraConfig(width_px=256, height_px=192).project(spots.hit_mm)
+    shift = np.linalg.norm(undistorted - spots.uv_px, axis=1)
+    assert shift.max() > 5  # the distortion moves the spots by pixels, so the test can tell
+    # the same 0.1 px bound as without distortion (measured: 0.03 px)
+    assert max(errors) < 0.1, f"worst centroid error {max(errors):.3f} px"

@@ -3,22 +3,39 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+import pytest
 
 from slsim.camera import CameraConfig
 from slsim.scene import scene_from_dict
 from slsim.truth import SPOT_STATUS, pixel_truth, spot_truth, true_calibration
 from tests.conftest import SMALL_CAMERA, plane_scene
 
-def test_camera_projection_agrees_with_opencv():
-    camera = CameraConfig(principal_offset_px=(3.25, -1.5))
+# barrel distortion of a rigid endoscope, with some decentring: OpenCV order k1 k2 p1 p2 k3
+ENDOSCOPE_DISTORTION = (-0.28, 0.09, 1.2e-3, -8e-4, -0.012)
+
+
+@pytest.mark.parametrize("distortion", [(0.0,) * 5, ENDOSCOPE_DISTORTION])
+def test_camera_projection_agrees_with_opencv(distortion):
+    camera = CameraConfig(principal_offset_px=(3.25, -1.5), distortion=distortion)
     rng = np.random.default_rng(1)
     points = rng.uniform([-60, -40, 60], [60, 40, 200], size=(500, 3))
     ours = camera.project(points)
-    cv, _ = cv2.projectPoints(points, np.zeros(3), np.zeros(3), camera.K, np.zeros(5))
-    # 1e-6 px: both are the same double-precision pinhole formula
+    cv, _ = cv2.projectPoints(points, np.zeros(3), np.zeros(3), camera.K, np.array(distortion))
+    # 1e-6 px (the bound): both evaluate the same double-precision Brown-Conrady model
     np.testing.assert_allclose(ours, cv.reshape(-1, 2), atol=1e-6)
+    # the inverse (fixed-point undistortion) recovers the viewing rays
     np.testing.assert_allclose(camera.pixel_rays(ours), points / np.linalg.norm(points, axis=1, keepdims=True),
-                               atol=1e-12)
+                               atol=1e-10)
+
+
+def test_vignetting_is_cos4_of_the_chief_ray():
+    camera = CameraConfig(width_px=64, height_px=48, vignetting_poly=(-0.1, 0.0))
+    factor = camera.relative_illumination()
+    uv = np.array([[0.0, 0.0], [31.5, 23.5]])  # a corner pixel and the image centre
+    cos = camera.pixel_rays(uv)[:, 2]
+    r2 = ((uv[:, 0] - camera.K[0, 2]) ** 2 + (uv[:, 1] - camera.K[1, 2]) ** 2) / camera.focal_px**2
+    np.testing.assert_allclose([factor[0, 0], 1.0], cos**4 * (1 - 0.1 * r2), rtol=1e-6)
+    assert factor.max() <= 1.0 and factor[0, 0] < 0.6  # 60 deg field: corners lose > 40 %
 
 
 def test_spot_truth_on_a_plane_matches_closed_form(projector):
