@@ -41,6 +41,11 @@ class FilterSet:
         """(C,) wavelength of each channel's maximum response, nm."""
         return WAVELENGTH_GRID_NM[np.argmax(self.transmission, axis=1)]
 
+    def subset(self, channels: list[int]) -> FilterSet:
+        """The set restricted to ``channels`` (indices, in the given order)."""
+        return FilterSet(spec=self.spec, names=tuple(self.names[c] for c in channels),
+                         transmission=self.transmission[channels])
+
     def to_msds(self) -> colour.MultiSpectralDistributions:
         """The set as colour-science MultiSpectralDistributions (for plotting or colorimetry)."""
         return colour.MultiSpectralDistributions(self.transmission.T, WAVELENGTH_GRID_NM,

@@ -5,9 +5,15 @@ Layout of a frame directory (format "slsim-frame", version 1)::
     frame.json   metadata: format/version, channel names and units, array shapes, the true
                  calibration, and the record (scene, camera, filter set, projector, render
                  settings, versions) that renders this frame again bit for bit
-    arrays.npz   image (H, W, C) float32 linear band radiance W/(mm^2 sr); depth_mm (H, W) float32
-                 (NaN: no surface); normal (H, W, 3) float32; label (H, W) int16 (fibre lighting the
-                 pixel directly, -1: none); spot_* (127, ...) per-fibre truth columns
+    arrays.npz   image (H, W, C) float32, noise-free: linear band radiance W/(mm^2 sr) without a
+                 sensor, mean photo-electrons per pixel with one (``image_units`` says which);
+                 depth_mm (H, W) float32 (NaN: no surface); normal (H, W, 3) float32; label (H, W)
+                 int16 (fibre lighting the pixel directly, -1: none); spot_* (127,) per-fibre truth
+                 columns (all at the first exposure). Optional, when present:
+                 band_time_s (C,), band_spot_uv_px (C, 127, 2), band_spot_status (C, 127),
+                 band_label (C, H, W): truth of each channel's own exposure (sequential capture);
+                 raw_dn (H, W) RGGB Bayer plane or (H, W, C) uint16, image_dn (H, W, C) uint16 (what
+                 a decoder receives: demosaiced, or the band stack), exposure_s (E,) per exposure
     spots.csv    the per-fibre truth as a table (fibre_id, wavelength, hit point, u/v, status, ...)
     scene.ply    the ground-truth mesh (camera frame, mm)
     preview.png  false-colour picture; labels.png the same with the true spot labels drawn on it
@@ -29,7 +35,10 @@ import numpy as np
 
 FRAME_FORMAT = "slsim-frame"
 FRAME_VERSION = 1
-IMAGE_UNITS = "W mm^-2 sr^-1 (linear radiance integrated against each channel's response)"
+RADIANCE_UNITS = "W mm^-2 sr^-1 (linear radiance integrated against each channel's response)"
+ELECTRON_UNITS = "mean photo-electrons per pixel per exposure (noise-free)"
+OPTIONAL_ARRAYS = ("band_time_s", "band_spot_uv_px", "band_spot_status", "band_label", "raw_dn", "image_dn",
+                   "exposure_s")
 
 
 class FrameFormatError(ValueError):
@@ -48,6 +57,14 @@ class Frame:
     spots: dict[str, np.ndarray]
     calibration: dict
     record: dict
+    image_units: str = RADIANCE_UNITS
+    band_time_s: np.ndarray | None = None
+    band_spot_uv_px: np.ndarray | None = None
+    band_spot_status: np.ndarray | None = None
+    band_label: np.ndarray | None = None
+    raw_dn: np.ndarray | None = None
+    image_dn: np.ndarray | None = None
+    exposure_s: np.ndarray | None = None
 
     @property
     def visible(self) -> np.ndarray:
@@ -79,9 +96,10 @@ def save_frame(frame: Frame, out_dir: str | Path, *, overwrite: bool = False,
         arrays = {"image": frame.image, "depth_mm": frame.depth_mm, "normal": frame.normal,
                   "label": frame.label}
         arrays.update({f"spot_{k}": np.asarray(v) for k, v in frame.spots.items()})
+        arrays.update({name: getattr(frame, name) for name in OPTIONAL_ARRAYS if getattr(frame, name) is not None})
         np.savez_compressed(tmp / "arrays.npz", **arrays)
         meta = {"format": FRAME_FORMAT, "format_version": FRAME_VERSION, "channels": list(frame.channels),
-                "image_units": IMAGE_UNITS, "image_shape": list(frame.image.shape),
+                "image_units": frame.image_units, "image_shape": list(frame.image.shape),
                 "spot_columns": list(frame.spots), "calibration": frame.calibration, "record": frame.record}
         (tmp / "frame.json").write_text(json.dumps(meta, indent=1))
         _write_csv(tmp / "spots.csv", frame.spots)
@@ -118,6 +136,8 @@ def load_frame(path: str | Path) -> Frame:
                                f"got {meta.get('format_version')!r}")
     with np.load(path / "arrays.npz", allow_pickle=False) as arrays:
         spots = {k: arrays[f"spot_{k}"] for k in meta["spot_columns"]}
+        optional = {name: arrays[name] for name in OPTIONAL_ARRAYS if name in arrays.files}
         return Frame(image=arrays["image"], channels=tuple(meta["channels"]), depth_mm=arrays["depth_mm"],
                      normal=arrays["normal"], label=arrays["label"], spots=spots,
-                     calibration=meta["calibration"], record=meta["record"])
+                     calibration=meta["calibration"], record=meta["record"], image_units=meta["image_units"],
+                     **optional)

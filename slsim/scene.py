@@ -1,8 +1,8 @@
 """Scenes: procedural shapes, their materials and the probe-camera rig, read from TOML.
 
 Coordinates are the camera frame (x right, y down, z forward, mm); the camera sits at the origin.
-A scene file (see scenes/plane.toml) holds ``name``, ``description``, an optional ``[rig]`` table
-and a list of ``[[shape]]`` tables. Every field is validated with an error naming file and field.
+A scene file (see scenes/plane.toml) holds ``name``, ``description``, an optional ``[rig]`` table,
+an optional ``[motion]`` table (respiration) and a list of ``[[shape]]`` tables. Every field is validated with an error naming file and field.
 """
 from __future__ import annotations
 
@@ -39,6 +39,24 @@ class Rig:
         return np.asarray(self.projector_position_mm, dtype=np.float64)
 
 
+@dataclass(frozen=True)
+class Motion:
+    """Periodic motion of the tissue (e.g. respiration): d(t) = amplitude sin(2 pi t / period + phase).
+
+    The probe and camera stay fixed; every shape is translated by d(t). Frames of a sequential
+    (filter-wheel) stack are taken at different t, so the stack is misregistered as a real one is.
+    """
+
+    amplitude_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    period_s: float = 4.0      # ~15 breaths per minute
+    phase_deg: float = 0.0
+
+    def displacement_mm(self, time_s: float) -> np.ndarray:
+        """(3,) displacement at ``time_s``, camera frame, mm."""
+        phase = 2 * np.pi * time_s / self.period_s + np.radians(self.phase_deg)
+        return np.asarray(self.amplitude_mm, dtype=np.float64) * np.sin(phase)
+
+
 @dataclass(frozen=True, eq=False)
 class Shape:
     """One surface: a triangle mesh (camera frame, mm) and its Lambertian albedo (0..1, grey)."""
@@ -56,6 +74,20 @@ class Scene:
     rig: Rig
     shapes: tuple[Shape, ...]
     record: dict  # the validated TOML content, enough to rebuild the scene (stored in each frame)
+    motion: Motion | None = None
+
+    def at_time(self, time_s: float) -> Scene:
+        """The scene with its shapes moved by the motion at ``time_s`` (itself when static)."""
+        if self.motion is None:
+            return self
+        offset = self.motion.displacement_mm(time_s)
+        moved = []
+        for shape in self.shapes:
+            mesh = shape.mesh.copy()
+            mesh.apply_translation(offset)
+            moved.append(Shape(name=shape.name, mesh=mesh, albedo=shape.albedo, smooth=shape.smooth))
+        return Scene(name=self.name, description=self.description, rig=self.rig, shapes=tuple(moved),
+                     record=self.record, motion=self.motion)
 
     def combined_mesh(self) -> trimesh.Trimesh:
         """All shapes as one mesh; ``face_attributes['shape']`` gives each face's shape index."""
@@ -106,7 +138,8 @@ SHAPE_TYPES: dict[str, Callable[[dict, str, str], tuple[trimesh.Trimesh, bool]]]
 
 def scene_from_dict(data: dict[str, Any], *, source: str = "<scene>") -> Scene:
     """Validate a parsed scene table and build it. ``source`` names the file in error messages."""
-    check_keys(data, source=source, section="", required=("name", "shape"), optional=("description", "rig"))
+    check_keys(data, source=source, section="", required=("name", "shape"),
+               optional=("description", "rig", "motion"))
     rig_table = data.get("rig", {})
     check_keys(rig_table, source=source, section="rig", required=(),
                optional=("projector_position_mm", "projector_toe_in_deg", "projector_roll_deg"))
@@ -133,7 +166,18 @@ def scene_from_dict(data: dict[str, Any], *, source: str = "<scene>") -> Scene:
         shapes.append(Shape(name=str(table.get("name", f"{table['type']}{i}")), mesh=mesh, albedo=albedo,
                             smooth=smooth))
     return Scene(name=str(data["name"]), description=str(data.get("description", "")), rig=rig,
-                 shapes=tuple(shapes), record=copy.deepcopy(data))
+                 shapes=tuple(shapes), record=copy.deepcopy(data), motion=_motion(data.get("motion"), source))
+
+
+def _motion(table: dict | None, source: str) -> Motion | None:
+    if table is None:
+        return None
+    check_keys(table, source=source, section="motion", required=("amplitude_mm", "period_s"),
+               optional=("phase_deg",))
+    return Motion(amplitude_mm=as_vector(table["amplitude_mm"], source=source, field="motion.amplitude_mm", length=3),
+                  period_s=as_float(table["period_s"], source=source, field="motion.period_s", minimum=0,
+                                    strict_min=True),
+                  phase_deg=as_float(table.get("phase_deg", 0.0), source=source, field="motion.phase_deg"))
 
 
 def load_scene(path: str | Path) -> Scene:

@@ -7,6 +7,7 @@ from slsim.config import ConfigError
 
 SPECTRAL_ESTIMATORS = ("fibre", "film")
 EMITTER_MODELS = ("projector", "spots")
+CAPTURE_MODES = ("auto", "snapshot", "sequential")
 
 
 @dataclass(frozen=True)
@@ -36,6 +37,35 @@ class RenderSettings:
         if self.defensive_wavelengths not in (1, 2, 3, 4):  # >= 1 keeps interreflections unbiased
             raise ConfigError(f"render.defensive_wavelengths: expected 1, 2, 3 or 4, "
                               f"got {self.defensive_wavelengths!r}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class CaptureSettings:
+    """How the camera takes the channels.
+
+    "snapshot": all channels in one exposure (the RGB Bayer camera; for other filter sets an ideal
+    multi-channel sensor). "sequential": one exposure per channel at ``frame_rate_hz``, as the
+    8-band filter wheel (paper: 8 consecutive frames at 30 fps form one stack), so tissue motion
+    misregisters the stack. "auto": snapshot for the "rgb" set, sequential for every other set.
+    """
+
+    mode: str = "auto"
+    frame_rate_hz: float = 30.0   # (paper) 30 fps, <= 33 ms exposure per frame
+
+    def __post_init__(self) -> None:
+        if self.mode not in CAPTURE_MODES:
+            raise ConfigError(f"capture.mode: expected one of {CAPTURE_MODES}, got {self.mode!r}")
+        if not self.frame_rate_hz > 0:
+            raise ConfigError(f"capture.frame_rate_hz: expected a positive number, got {self.frame_rate_hz}")
+
+    def resolve(self, filter_spec: str) -> str:
+        """The concrete mode ("snapshot" or "sequential") for a filter set spec."""
+        if self.mode != "auto":
+            return self.mode
+        return "snapshot" if filter_spec == "rgb" else "sequential"
 
     def to_dict(self) -> dict:
         return asdict(self)
