@@ -13,9 +13,9 @@ spot's peak, channels carrying >= 10 % of the pixel's strongest channel), the re
 Equal-time comparison: noise^2 x time is constant for an unbiased Monte Carlo estimator, so
 efficiency = 1 / (noise^2 x time) and the equal-time noise ratio is sqrt(efficiency ratio).
 
-Indirect noise: the same measure over pixels lit only by interreflections (more than 2 px from
-any beam-lit pixel, radiance >= 1 % of a typical spot core): where fireflies from fibres outside a pixel's sampling
-distribution show up on curved scenes.
+Indirect noise: over surface pixels lit only by interreflections (more than 2 px from any
+beam-lit pixel), sqrt(mean((X1 - X2)^2) / 2) / mean(reference): the fireflies of curved scenes;
+``indirect_level`` is that light's mean relative to the spot cores'.
 
 Each (scene, camera, method) group runs in its own process so its peak resident memory is its own.
 
@@ -49,17 +49,21 @@ def _spot_mask(reference: np.ndarray, label: np.ndarray) -> np.ndarray:
     return core[..., None] & significant
 
 
-def _indirect_mask(reference: np.ndarray, label: np.ndarray, spot_mask: np.ndarray) -> np.ndarray:
-    """(H, W, C) bool: pixels lit only by interreflection, >= 1 % of a typical spot core.
+def _indirect_mask(label: np.ndarray, depth_mm: np.ndarray, n_channels: int) -> np.ndarray:
+    """(H, W, C) bool: surface pixels more than 2 px from any pixel whose centre a beam lights.
 
-    "Only" = more than 2 px from any pixel whose centre a beam lights (so partly covered spot-edge
-    pixels do not count); on the plane there are none.
+    Their light is interreflection only (on the plane: none at all).
     """
     from scipy.ndimage import binary_dilation
 
-    level = 0.01 * np.median(reference[spot_mask])
-    far = ~binary_dilation(label >= 0, iterations=2)
-    return far[..., None] & (reference.sum(axis=2, keepdims=True) >= level) & (reference >= 0.1 * level)
+    far = ~binary_dilation(label >= 0, iterations=2) & np.isfinite(depth_mm)
+    return np.repeat(far[..., None], n_channels, axis=2)
+
+
+def _indirect_noise(a: np.ndarray, b: np.ndarray, reference: np.ndarray, mask: np.ndarray) -> tuple[float, float]:
+    """(relative noise of the indirect light, its level relative to the spot cores' mean)."""
+    level = float(np.mean(reference[mask]))
+    return float(np.sqrt(np.mean((a - b)[mask] ** 2) / 2) / level), level
 
 
 def _noise(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> tuple[float, float]:
@@ -87,10 +91,12 @@ def run_group(scene_name: str, camera_name: str, method: str, spp_list: tuple[in
     camera = CameraConfig(width_px=width, height_px=height)
     filters = load_filter_set(camera_name)
     projector = Projector()
-    label = pixel_truth(scene, camera, projector).label
+    pixels = pixel_truth(scene, camera, projector)
+    label = pixels.label
     reference = render_image(scene, camera, filters, projector, RenderSettings(spp=64, seed=999))
     mask = _spot_mask(reference, label)
-    indirect = _indirect_mask(reference, label, mask)
+    indirect = _indirect_mask(label, pixels.depth_mm, filters.n_channels)
+    indirect &= reference.sum(axis=2, keepdims=True) > 0  # pixels some interreflection reaches at 64 spp
     estimator, emitter = {"fibre": ("fibre", "projector"), "film": ("film", "projector"),
                           "spots": ("film", "spots")}[method]
 
@@ -109,7 +115,8 @@ def run_group(scene_name: str, camera_name: str, method: str, spp_list: tuple[in
         bias = float(np.mean(0.5 * (a + b)[mask]) / np.mean(reference[mask]) - 1)
         row = {"spp": spp, "seconds": seconds, "noise": rms, "noise_robust": robust, "mean_vs_reference": bias}
         if indirect.any():
-            row["noise_indirect"], row["noise_indirect_robust"] = _noise(a, b, indirect)
+            row["noise_indirect"], level = _indirect_noise(a, b, reference, indirect)
+            row["indirect_level"] = level / float(np.mean(reference[mask]))
         rows.append(row)
     return {"scene": scene_name, "camera": camera_name, "method": method, "width": width, "height": height,
             "rows": rows, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}

@@ -14,11 +14,17 @@ times an optional even polynomial 1 + v2 r_d^2 + v4 r_d^4 in normalised distorte
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+import tomllib
+from dataclasses import asdict, dataclass, fields
+from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 
-from slsim.config import ConfigError
+from slsim.config import ConfigError, check_keys
+
+#: Named cameras: ``cameras/NAME.toml`` with [provenance], [geometry] (this module) and [sensor] tables.
+CAMERAS_DIR = Path(__file__).resolve().parents[1] / "cameras"
 
 UNDISTORT_ITERATIONS = 30  # fixed-point iterations of the inverse; converges to ~1e-12 for |k1| < 0.5
 
@@ -116,21 +122,60 @@ class CameraConfig:
                 & (uv[:, 1] >= -0.5) & (uv[:, 1] < self.height_px - 0.5))
 
     def relative_illumination(self) -> np.ndarray:
-        """(H, W) float32 vignetting factor at each pixel centre (1 on the optical axis)."""
-        v, u = np.mgrid[0:self.height_px, 0:self.width_px]
-        uv = np.column_stack([u.ravel(), v.ravel()]).astype(np.float64)
-        factor = np.ones(len(uv))
-        if self.vignetting_cos4:
-            factor *= self.pixel_rays(uv)[:, 2] ** 4
-        v2, v4 = self.vignetting_poly
-        if v2 or v4:
-            K = self.K
-            r2 = ((uv[:, 0] - K[0, 2]) / K[0, 0]) ** 2 + ((uv[:, 1] - K[1, 2]) / K[1, 1]) ** 2
-            factor *= 1.0 + r2 * (v2 + r2 * v4)
-        return factor.reshape(self.height_px, self.width_px).astype(np.float32)
+        """(H, W) float32 vignetting factor at each pixel centre (1 on the optical axis); read-only, cached."""
+        return _relative_illumination(self)
 
     def to_dict(self) -> dict:
         d = asdict(self)
         for name in ("principal_offset_px", "distortion", "vignetting_poly"):
             d[name] = list(getattr(self, name))
         return d
+
+
+@lru_cache(maxsize=8)
+def _relative_illumination(camera: CameraConfig) -> np.ndarray:
+    v, u = np.mgrid[0:camera.height_px, 0:camera.width_px]
+    uv = np.column_stack([u.ravel(), v.ravel()]).astype(np.float64)
+    factor = np.ones(len(uv))
+    if camera.vignetting_cos4:
+        factor *= camera.pixel_rays(uv)[:, 2] ** 4
+    v2, v4 = camera.vignetting_poly
+    if v2 or v4:
+        K = camera.K
+        r2 = ((uv[:, 0] - K[0, 2]) / K[0, 0]) ** 2 + ((uv[:, 1] - K[1, 2]) / K[1, 1]) ** 2
+        factor *= 1.0 + r2 * (v2 + r2 * v4)
+    factor = factor.reshape(camera.height_px, camera.width_px).astype(np.float32)
+    factor.flags.writeable = False
+    return factor
+
+
+def camera_file(spec: str) -> Path:
+    """A named camera ("icx204_endoscope" -> cameras/icx204_endoscope.toml) or a path to a .toml file."""
+    path = Path(spec) if spec.endswith(".toml") else CAMERAS_DIR / f"{spec}.toml"
+    if not path.is_file():
+        known = ", ".join(sorted(p.stem for p in CAMERAS_DIR.glob("*.toml")))
+        raise ConfigError(f"{path}: camera file not found (named cameras: {known})")
+    return path
+
+
+def read_camera_table(spec: str, table: str) -> tuple[Path, dict]:
+    """(file, its ``[table]``) of a camera file; ConfigError naming the file when absent or invalid."""
+    path = camera_file(spec)
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from exc
+    if table not in data:
+        raise ConfigError(f"{path}: {table}: required table is missing")
+    return path, data[table]
+
+
+def load_camera_geometry(spec: str, **overrides) -> CameraConfig:
+    """CameraConfig from the ``[geometry]`` table of a camera file; ``overrides`` replace fields."""
+    path, table = read_camera_table(spec, "geometry")
+    names = [f.name for f in fields(CameraConfig)]
+    check_keys(table, source=str(path), section="geometry", required=(), optional=names)
+    try:
+        return CameraConfig(**{**table, **overrides})
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from exc

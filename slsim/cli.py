@@ -60,10 +60,19 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--spp", type=_positive_int, default=16, help="samples per pixel (default 16)")
     r.add_argument("--seed", type=_non_negative_int, default=0, help="random seed (default 0)")
     r.add_argument("--out", type=Path, required=True, help="output frame directory")
-    r.add_argument("--width", type=_positive_int, default=1024, help="image width in pixels (default 1024)")
-    r.add_argument("--height", type=_positive_int, default=768, help="image height in pixels (default 768)")
+    r.add_argument("--width", type=_positive_int, default=None,
+                   help="image width in pixels (default 1024, or the --sensor camera's)")
+    r.add_argument("--height", type=_positive_int, default=None,
+                   help="image height in pixels (default 768, or the --sensor camera's)")
     r.add_argument("--estimator", choices=("fibre", "film"), default="fibre",
                    help="spectral sampling: fibre-guided (default) or Mitsuba's film sampling (baseline)")
+    r.add_argument("--capture", choices=("auto", "snapshot", "sequential"), default="auto",
+                   help="one exposure, or one per band at 30 fps (filter wheel); auto: snapshot for rgb only")
+    r.add_argument("--sensor", default=None,
+                   help="camera sensor model: a name in cameras/ (e.g. icx204_endoscope) or a TOML file; "
+                        "default: none (noise-free radiance only)")
+    r.add_argument("--exposure-ms", type=float, default=None,
+                   help="exposure per frame in ms (default: auto-exposure below saturation)")
     r.add_argument("--variant", default=None, help="Mitsuba variant (default: cuda, else llvm, else scalar)")
     r.add_argument("--force", action="store_true", help="replace --out if it exists")
     rr = sub.add_parser("rerender", help="render a frame again from its own record, into a new directory")
@@ -74,24 +83,30 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _render(args: argparse.Namespace) -> None:
-    from slsim.camera import CameraConfig
+    from slsim.camera import CameraConfig, load_camera_geometry
     from slsim.filters import load_filter_set
     from slsim.pipeline import make_frame, write_frame
     from slsim.projector import Projector
     from slsim.scene import load_scene
-    from slsim.settings import RenderSettings
+    from slsim.sensor import load_sensor
+    from slsim.settings import CaptureSettings, RenderSettings
 
     if args.out.exists() and not args.force:
         raise ConfigError(f"{args.out}: output directory already exists (use --force to replace it)")
     scene = load_scene(args.scene)
     filter_set = load_filter_set(args.camera)
-    camera = CameraConfig(width_px=args.width, height_px=args.height)
+    size = {k: v for k, v in (("width_px", args.width), ("height_px", args.height)) if v is not None}
+    camera = load_camera_geometry(args.sensor, **size) if args.sensor else CameraConfig(**size)
     settings = RenderSettings(spp=args.spp, seed=args.seed, spectral_sampling=args.estimator)
-    frame = make_frame(scene, camera, filter_set, Projector(), settings, variant=args.variant,
-                       progress=ProgressBar())
+    sensor = None if args.sensor is None else load_sensor(args.sensor)
+    if args.exposure_ms is not None and not args.exposure_ms > 0:
+        raise ConfigError(f"--exposure-ms: expected a positive number, got {args.exposure_ms}")
+    frame = make_frame(scene, camera, filter_set, Projector(), settings, capture=CaptureSettings(mode=args.capture),
+                       sensor=sensor, exposure_s=None if args.exposure_ms is None else args.exposure_ms * 1e-3,
+                       variant=args.variant, progress=ProgressBar())
     write_frame(frame, args.out, overwrite=args.force, scene=scene, peak_wavelength_nm=filter_set.peak_wavelength_nm)
     n_visible = int(frame.visible.sum())
-    print(f"wrote {args.out}: {args.width}x{args.height}, {filter_set.n_channels} channels "
+    print(f"wrote {args.out}: {camera.width_px}x{camera.height_px}, {filter_set.n_channels} channels "
           f"({', '.join(filter_set.names)}), {n_visible}/127 spots visible; "
           f"picture {args.out / 'preview.png'}, labels {args.out / 'labels.png'}")
 

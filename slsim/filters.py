@@ -17,6 +17,7 @@ from slsim.config import ConfigError
 from slsim.grid import WAVELENGTH_GRID_NM, resample
 
 BUILTIN_FILTER_SETS = {"rgb": spectra.load_rgb_sensitivities, "ms8": spectra.load_ms8_filters}
+SENSITIVITY_SETS = ("rgb",)  # whole-camera spectral sensitivities (QE included)
 
 
 @dataclass(frozen=True, eq=False)
@@ -26,11 +27,14 @@ class FilterSet:
     ``transmission`` : (C, L) float64, relative response of each channel (0..1) on WAVELENGTH_GRID_NM.
     ``names`` : C channel names, in band order (increasing peak wavelength for the shipped sets).
     ``spec`` : how it was specified ("rgb", "ms8" or a file path), recorded in each frame.
+    ``response`` : "transmission" (filters in front of a bare sensor, whose QE the sensor model
+    adds) or "sensitivity" (whole-camera curves that include the silicon's QE, as "rgb").
     """
 
     spec: str
     names: tuple[str, ...]
     transmission: np.ndarray
+    response: str = "transmission"
 
     @property
     def n_channels(self) -> int:
@@ -44,7 +48,7 @@ class FilterSet:
     def subset(self, channels: list[int]) -> FilterSet:
         """The set restricted to ``channels`` (indices, in the given order)."""
         return FilterSet(spec=self.spec, names=tuple(self.names[c] for c in channels),
-                         transmission=self.transmission[channels])
+                         transmission=self.transmission[channels], response=self.response)
 
     def to_msds(self) -> colour.MultiSpectralDistributions:
         """The set as colour-science MultiSpectralDistributions (for plotting or colorimetry)."""
@@ -71,7 +75,14 @@ def load_filter_set(spec: str) -> FilterSet:
                     else spectra.load_csv_spectra(path))
         except spectra.SpectraFormatError as exc:
             raise ConfigError(str(exc)) from exc
-    transmission = resample(np.asarray(msds.wavelengths), np.asarray(msds.values).T)
+    wavelengths, values = np.asarray(msds.wavelengths), np.asarray(msds.values).T
+    for name, curve in zip(msds.labels, values, strict=True):
+        peak_nm = wavelengths[np.argmax(curve)]
+        if not WAVELENGTH_GRID_NM[0] <= peak_nm <= WAVELENGTH_GRID_NM[-1]:
+            raise ConfigError(f"{spec}: channel {name!r}: peaks at {peak_nm:g} nm, outside the rendered range "
+                              f"{WAVELENGTH_GRID_NM[0]:g}-{WAVELENGTH_GRID_NM[-1]:g} nm")
+    transmission = resample(wavelengths, values)
     if np.any(transmission < 0) or not np.all(transmission.max(axis=1) > 0):
         raise ConfigError(f"{spec}: every channel needs a non-negative response that is > 0 somewhere")
-    return FilterSet(spec=spec, names=tuple(msds.labels), transmission=transmission)
+    return FilterSet(spec=spec, names=tuple(msds.labels), transmission=transmission,
+                     response="sensitivity" if spec in SENSITIVITY_SETS else "transmission")

@@ -8,18 +8,21 @@ from __future__ import annotations
 import hashlib
 import platform
 import tempfile
+from dataclasses import asdict, replace
 from importlib import metadata
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
-from slsim import backend, preview, spectra
+from slsim import backend, bayer, preview, spectra
+from slsim import sensor as sensor_model
 from slsim.camera import CameraConfig
 from slsim.filters import FilterSet, load_filter_set
-from slsim.frame import Frame, save_frame
+from slsim.frame import ELECTRON_UNITS, RADIANCE_UNITS, Frame, save_frame
 from slsim.projector import Projector, ProjectorConfig
-from slsim.settings import RenderSettings
+from slsim.sensor import SensorConfig
+from slsim.settings import CaptureSettings, RenderSettings
 from slsim.scene import Scene, scene_from_dict
 from slsim.truth import pixel_truth, spot_truth, true_calibration
 
@@ -59,35 +62,101 @@ def _filter_from_record(record: dict) -> FilterSet:
     return FilterSet(spec=record["spec"], names=loaded.names, transmission=loaded.transmission)
 
 
+def _band_seed(seed: int, exposure: int) -> int:
+    """A distinct, reproducible random stream for each exposure of a frame."""
+    return (seed * 1_000_003 + exposure) % (2**31)
+
+
 def make_frame(scene: Scene, camera: CameraConfig, filter_set: FilterSet, projector: Projector,
-               settings: RenderSettings, *, variant: str | None = None,
-               progress: Progress | None = None) -> Frame:
-    """Render and label one frame. ``variant`` as in ``backend.select_variant``."""
+               settings: RenderSettings, *, capture: CaptureSettings = CaptureSettings(),
+               sensor: SensorConfig | None = None, exposure_s: float | None = None,
+               variant: str | None = None, progress: Progress | None = None) -> Frame:
+    """Render and label one frame.
+
+    ``capture``: one snapshot, or one exposure per channel (filter wheel) at the capture frame
+    rate, each with the scene moved by its motion and with its own truth. ``sensor``: when given,
+    the render is in photo-electrons and the sensor model writes ``raw_dn`` / ``image_dn``
+    (``exposure_s`` None: auto-exposure per exposure). ``variant`` as in backend.select_variant.
+    """
     chosen = backend.select_variant(variant)
     from slsim.render import render_image  # needs the variant set
 
-    image = render_image(scene, camera, filter_set, projector, settings, progress)
-    mesh = scene.combined_mesh()
-    spots = spot_truth(scene, camera, projector, mesh)
-    pixels = pixel_truth(scene, camera, projector, mesh)
+    progress = progress or (lambda fraction, message: None)
+    mode = capture.resolve(filter_set.spec)
+    everything = list(range(filter_set.n_channels))
+    groups = [everything] if mode == "snapshot" else [[c] for c in everything]  # channels of each exposure
+    times = [e / capture.frame_rate_hz if mode == "sequential" else 0.0 for e in range(len(groups))]
+    # a static scene looks the same at every exposure: render all channels and trace the truth once
+    passes = list(zip(times, groups, strict=True)) if scene.motion is not None else [(0.0, everything)]
+    rendered_set = filter_set if sensor is None else sensor_model.electron_filter_set(filter_set, sensor)
+    image = np.empty((camera.height_px, camera.width_px, filter_set.n_channels), dtype=np.float32)
+    truth_at = {}
+    for p, (time_s, channels) in enumerate(passes):
+        moved = scene.at_time(time_s)
+
+        def report(fraction: float, message: str, p: int = p) -> None:
+            progress((p + fraction) / len(passes), f"pass {p + 1}/{len(passes)}: {message}")
+
+        image[..., channels] = render_image(moved, camera, rendered_set.subset(channels), projector,
+                                            replace(settings, seed=_band_seed(settings.seed, p)), report)
+        mesh = moved.combined_mesh()
+        truth_at[time_s] = (spot_truth(moved, camera, projector, mesh), pixel_truth(moved, camera, projector, mesh))
+    truths = [(t, *truth_at[t if scene.motion is not None else 0.0]) for t in times]
+    _, spots, pixels = truths[0]
     record = {
         "record_version": RECORD_VERSION, "variant": chosen, "versions": _versions(),
         "scene": scene.record, "camera": camera.to_dict(), "filter_set": _filter_record(filter_set),
-        "projector": projector.config.to_dict(), "render": settings.to_dict(),
+        "projector": projector.config.to_dict(), "render": settings.to_dict(), "capture": capture.to_dict(),
+        "sensor": None if sensor is None else asdict(sensor), "exposure_s": exposure_s,
     }
+    optional: dict = {}
+    if mode == "sequential":
+        optional.update(band_time_s=np.array([t for t, _, _ in truths]),
+                        band_spot_uv_px=np.stack([s.uv_px for _, s, _ in truths]),
+                        band_spot_status=np.stack([s.status for _, s, _ in truths]).astype(np.int8),
+                        band_label=np.stack([p.label for _, _, p in truths]))
+    units = RADIANCE_UNITS
+    if sensor is not None:
+        image, sensor_arrays = _expose(image, groups, camera, sensor, exposure_s, settings.seed, mode)
+        optional.update(sensor_arrays)
+        units = ELECTRON_UNITS
     return Frame(image=image, channels=filter_set.names, depth_mm=pixels.depth_mm, normal=pixels.normal,
                  label=pixels.label, spots=spots.table(), calibration=true_calibration(camera, projector, scene),
-                 record=record)
+                 record=record, image_units=units, **optional)
+
+
+def _expose(radiance: np.ndarray, groups: list[list[int]], camera: CameraConfig, sensor: SensorConfig,
+            exposure_s: float | None, seed: int, mode: str) -> tuple[np.ndarray, dict]:
+    """Sensor stage: electron-weighted radiance (H, W, C) -> (mean electrons, raw/processed DN arrays)."""
+    rate = sensor_model.electron_rate(radiance, camera, sensor)
+    bayer_rgb = mode == "snapshot" and rate.shape[2] == 3
+    exposures, electrons = [], np.empty_like(rate)
+    raw = np.empty(rate.shape[:2] if bayer_rgb else rate.shape, dtype=np.uint16)
+    for e, channels in enumerate(groups):
+        plane = bayer.mosaic(rate) if bayer_rgb else rate[..., channels]
+        # auto-exposure reads the channels themselves (a mosaic's neighbours are other colours)
+        t = exposure_s if exposure_s is not None else sensor_model.auto_exposure(rate[..., channels], sensor)
+        exposures.append(t)
+        electrons[..., channels] = rate[..., channels] * t
+        noisy = sensor_model.expose(plane, sensor, t, seed=_band_seed(seed, 1000 + e))
+        if bayer_rgb:
+            raw = noisy
+        else:
+            raw[..., channels] = noisy
+    image_dn = bayer.demosaic(raw) if bayer_rgb else raw
+    return electrons, {"raw_dn": raw, "image_dn": image_dn, "exposure_s": np.array(exposures)}
 
 
 def render_record(record: dict, *, progress: Progress | None = None) -> Frame:
     """Render a frame again from its record (``frame.record``)."""
     projector_cfg = dict(record["projector"])
     projector_cfg["damaged_fibres"] = tuple(tuple(p) for p in projector_cfg.get("damaged_fibres", ()))
+    sensor = None if record.get("sensor") is None else sensor_model.SensorConfig(**record["sensor"])
     return make_frame(scene_from_dict(record["scene"], source="frame record: scene"),
                       CameraConfig(**record["camera"]), _filter_from_record(record["filter_set"]),
                       Projector(ProjectorConfig(**projector_cfg)), RenderSettings(**record["render"]),
-                      variant=record["variant"], progress=progress)
+                      capture=CaptureSettings(**record.get("capture", {})), sensor=sensor,
+                      exposure_s=record.get("exposure_s"), variant=record["variant"], progress=progress)
 
 
 def write_frame(frame: Frame, out_dir: str | Path, *, overwrite: bool = False,
@@ -101,6 +170,10 @@ def write_frame(frame: Frame, out_dir: str | Path, *, overwrite: bool = False,
                                    frame.spots["fibre_id"][visible])
     extra = {"preview.png": lambda p: preview.write_png(p, picture),
              "labels.png": lambda p: preview.write_png(p, labelled)}
+    if frame.image_dn is not None:
+        signal_dn = frame.image_dn.astype(np.float32) - frame.record["sensor"]["black_level_dn"]
+        camera_picture = preview.false_colour(np.clip(signal_dn, 0.0, None), peaks)
+        extra["preview_dn.png"] = lambda p: preview.write_png(p, camera_picture)
     if scene is not None:
         extra["scene.ply"] = lambda p: scene.combined_mesh().export(p)
     return save_frame(frame, out_dir, overwrite=overwrite, extra_files=extra)

@@ -319,7 +319,7 @@ class _FibreEstimator:
         s = self.settings
         lanes = (rows.stop - rows.start) * self.camera.width_px * s.spp
         sampler = mi.load_dict({"type": "independent"})
-        sampler.seed(s.seed * 7919 + pass_index, lanes)
+        sampler.seed((s.seed * 7919 + pass_index) % 2**32, lanes)
         _, direction = self._camera_rays(rows, sampler)
         origin = mi.Point3f(0.0, 0.0, 0.0)
         si = self.mscene.ray_intersect(mi.Ray3f(origin, direction))

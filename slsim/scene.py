@@ -2,7 +2,8 @@
 
 Coordinates are the camera frame (x right, y down, z forward, mm); the camera sits at the origin.
 A scene file (see scenes/plane.toml) holds ``name``, ``description``, an optional ``[rig]`` table,
-an optional ``[motion]`` table (respiration) and a list of ``[[shape]]`` tables. Every field is validated with an error naming file and field.
+an optional ``[motion]`` table (respiration) and a list of ``[[shape]]`` tables. Every field is
+validated with an error naming file and field.
 """
 from __future__ import annotations
 

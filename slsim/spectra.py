@@ -30,7 +30,8 @@ SF11_FILE = "sf11_sellmeier.toml"
 SUPERCONTINUUM_FILE = "supercontinuum.csv"
 RGB_FILE = "rgb_nikon_d5100_npl.csv"
 MS8_FILE = "ms8_filters.toml"
-DATA_FILES: tuple[str, ...] = (SF11_FILE, SUPERCONTINUUM_FILE, RGB_FILE, MS8_FILE)
+QE_ICX204_FILE = "qe_icx204_modelled.csv"  # read by slsim.sensor (cameras/*.toml name it)
+DATA_FILES: tuple[str, ...] = (SF11_FILE, SUPERCONTINUUM_FILE, RGB_FILE, MS8_FILE, QE_ICX204_FILE)
 
 PROVENANCE_KEYS = ("source", "units", "licence", "kind")
 KINDS = ("measured", "modelled")
@@ -239,6 +240,10 @@ def load_filter_set_toml(path: str | Path) -> colour.MultiSpectralDistributions:
         for field, (expected, check) in _BAND_FIELDS.items():
             if not check(band[field]):
                 raise SpectraFormatError(path, f"band[{i}].{field}", expected, repr(band[field]))
+        if not FILTER_GRID_NM[0] <= band["centre_nm"] <= FILTER_GRID_NM[-1]:
+            raise SpectraFormatError(path, f"band[{i}].centre_nm",
+                                     f"a wavelength inside the rendered range {FILTER_GRID_NM[0]:g}-"
+                                     f"{FILTER_GRID_NM[-1]:g} nm", repr(band["centre_nm"]))
         if i and band["centre_nm"] <= bands[i - 1]["centre_nm"]:
             raise SpectraFormatError(
                 path, f"band[{i}].centre_nm", f"more than band[{i - 1}].centre_nm = {bands[i - 1]['centre_nm']}",

@@ -1,0 +1,468 @@
+"""The camera sensor after EMVA 1288: photo-electron rates -> raw digital numbers (DN).
+
+The chain, for pixel p, channel c and exposure t (s):
+
+    electron_filter_set   channel response x QE(lambda) x lambda / (h c): the renderer then
+                          integrates photo-electron rates, e- s^-1 mm^-2 sr^-1, instead of radiance
+    electron_rate         camera equation, pi L T / (4 N^2) x pixel area x vignetting -> e-/s per pixel
+    expose                mean e- = rate (1 + PRNU_p) t + (D + DSNU_p) t;
+                          e- = Poisson(mean) + N(0, sigma_d^2), clipped at the full well;
+                          DN = round(K e- + black level), clipped to the ADC's range
+    photon_transfer       the EMVA 1288 estimates of K, sigma_d and D from flat and dark frame pairs
+
+Fixed-pattern noise (PRNU, DSNU) belongs to one physical sensor (``fpn_seed``) and is shared by all
+channels, since one sensor takes every band; temporal noise comes from each exposure's ``seed``.
+Named cameras live in ``cameras/NAME.toml``; this module reads their ``[sensor]`` table.
+No Mitsuba here: numpy only.
+"""
+from __future__ import annotations
+
+import math
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, fields
+from functools import lru_cache
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from slsim import spectra
+from slsim.config import ConfigError, as_float, as_int, check_keys
+from slsim.filters import FilterSet
+from slsim.grid import WAVELENGTH_GRID_NM, resample
+
+if TYPE_CHECKING:
+    from slsim.camera import CameraConfig
+from slsim.camera import read_camera_table
+
+PLANCK_J_S = 6.62607015e-34          # exact (SI 2019)
+LIGHT_SPEED_M_S = 299_792_458.0      # exact
+BIT_DEPTHS = (8, 10, 12, 14, 16)
+POISSON_MAX_MEAN_E = 30.0            # shot noise is Poisson below this mean (e-), Gaussian (var = mean) above
+TINY_MEAN_E = 0.01                   # Poisson below: by thinning (one proposal per ~100 draws)
+INVERSION_MAX_MEAN_E = 3.0           # Poisson below: by CDF inversion; above, by Generator.poisson
+BLOCK_ELEMENTS = 1 << 19             # per noise block (whole rows): one random stream each; big enough
+                                     # that numpy calls outlast the GIL hand-over, so threads scale
+THREADS = min(8, os.cpu_count() or 1)  # numpy releases the GIL, so blocks run in parallel
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """Radiometry and noise of the camera (EMVA 1288 linear model). Defaults: cameras/icx204_endoscope.toml.
+
+    Every value but the QE file name is a modelled assumption for a 2012-era interline CCD (see the
+    TOML's provenance). Types are checked and ints become floats where a float is expected.
+    """
+
+    name: str = "icx204_endoscope"                     # the named camera (cameras/NAME.toml)
+    quantum_efficiency: str = "qe_icx204_modelled.csv"  # QE(lambda) file in spectra/, e- per photon
+    full_well_e: float = 12000.0        # saturation capacity of a pixel, e-
+    read_noise_e: float = 12.0          # temporal dark noise, e- rms
+    dark_current_e_per_s: float = 25.0  # mean dark current, e-/s
+    dsnu_e_per_s: float = 8.0           # std of the per-pixel dark current (DSNU), e-/s
+    prnu: float = 0.01                  # std of the per-pixel gain (PRNU), fraction
+    system_gain_dn_per_e: float = 0.32  # K, DN per electron
+    bit_depth: int = 12                 # ADC resolution, bits
+    black_level_dn: float = 64.0        # offset added before the ADC, DN
+    f_number: float = 5.6               # working f-number of endoscope + coupler
+    optics_transmission: float = 0.4    # transmission of endoscope + coupler, fraction
+    exposure_max_s: float = 0.033       # (paper) 30 fps: the longest exposure per frame
+    fpn_seed: int = 204                 # which physical sensor: seeds the PRNU and DSNU patterns
+
+    def __post_init__(self) -> None:
+        def check(field: str, ok: bool, expected: str) -> None:
+            if not ok:
+                raise ConfigError(f"sensor.{field}: expected {expected}, got {getattr(self, field)!r}")
+
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.type == "str":
+                check(f.name, isinstance(value, str) and value.strip() != "", "a non-empty string")
+            elif f.type == "int":
+                check(f.name, isinstance(value, int) and not isinstance(value, bool), "an integer")
+            else:
+                number = isinstance(value, (int, float)) and not isinstance(value, bool)
+                check(f.name, number and math.isfinite(value), "a finite number")
+                object.__setattr__(self, f.name, float(value))
+        check("quantum_efficiency", (spectra.SPECTRA_DIR / self.quantum_efficiency).is_file(),
+              f"a .csv file in {spectra.SPECTRA_DIR}")
+        check("full_well_e", self.full_well_e > 0, "a number > 0")
+        check("read_noise_e", self.read_noise_e >= 0, "a number >= 0")
+        check("dark_current_e_per_s", self.dark_current_e_per_s >= 0, "a number >= 0")
+        check("dsnu_e_per_s", self.dsnu_e_per_s >= 0 and (self.dsnu_e_per_s == 0 or self.dark_current_e_per_s > 0),
+              "a number >= 0, and 0 when dark_current_e_per_s is 0")
+        check("prnu", 0 <= self.prnu <= 0.1, "a fraction in [0, 0.1]")
+        check("system_gain_dn_per_e", self.system_gain_dn_per_e > 0, "a number > 0")
+        check("bit_depth", self.bit_depth in BIT_DEPTHS, f"one of {', '.join(map(str, BIT_DEPTHS))}")
+        check("black_level_dn", 0 <= self.black_level_dn < self.dn_max, f"a number in [0, {self.dn_max})")
+        check("f_number", self.f_number >= 0.5, "a number >= 0.5")
+        check("optics_transmission", 0 < self.optics_transmission <= 1, "a number in (0, 1]")
+        check("exposure_max_s", self.exposure_max_s > 0, "a number > 0")
+        check("fpn_seed", self.fpn_seed >= 0, "an integer >= 0")
+
+    @property
+    def dn_max(self) -> int:
+        """Largest raw value the ADC can write, 2^bit_depth - 1."""
+        return 2 ** self.bit_depth - 1
+
+    @property
+    def saturation_dn(self) -> float:
+        """Raw value of a saturated pixel: the full well's or the ADC's, whichever comes first."""
+        full_well_dn = np.rint(self.system_gain_dn_per_e * self.full_well_e + self.black_level_dn)
+        return min(float(self.dn_max), float(full_well_dn))
+
+    @property
+    def saturation_e(self) -> float:
+        """Electrons at which the output saturates: the full well or the ADC's range, whichever is fewer."""
+        return min(self.full_well_e, (self.dn_max - self.black_level_dn) / self.system_gain_dn_per_e)
+
+
+def load_sensor(spec: str | Path) -> SensorConfig:
+    """A camera name in cameras/ (e.g. "icx204_endoscope") or a path to a .toml -> its ``[sensor]`` table.
+
+    Every field of SensorConfig is required; a missing, unknown (misspelt) or bad field raises a
+    ConfigError naming the file and the field. Other tables of the file are not read here.
+    """
+    path, table = read_camera_table(str(spec), "sensor")
+    source = str(path)
+    check_keys(table, source=source, section="sensor", required=[f.name for f in fields(SensorConfig)])
+    convert = {"float": as_float, "int": as_int}
+    values = {f.name: convert[f.type](table[f.name], source=source, field=f"sensor.{f.name}")
+              if f.type in convert else table[f.name] for f in fields(SensorConfig)}
+    try:
+        return SensorConfig(**values)
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+
+
+def quantum_efficiency(sensor: SensorConfig) -> np.ndarray:
+    """(L,) float64 QE on WAVELENGTH_GRID_NM, electrons per incident photon (linear between table rows)."""
+    path = spectra.SPECTRA_DIR / sensor.quantum_efficiency
+    try:
+        msds = spectra.load_csv_spectra(path, columns=("wavelength_nm", "qe"))
+    except spectra.SpectraFormatError as exc:
+        raise ConfigError(str(exc)) from exc
+    qe = resample(np.asarray(msds.wavelengths), np.asarray(msds.values)[:, 0])
+    if np.any(qe < 0) or np.any(qe > 1):
+        raise ConfigError(f"{path.name}: qe: expected electrons per photon in [0, 1], got {qe.min()}..{qe.max()}")
+    return qe
+
+
+def electron_filter_set(filter_set: FilterSet, sensor: SensorConfig) -> FilterSet:
+    """The channel responses times QE(lambda) lambda / (h c): transmission in e- per J.
+
+    Rendering with it integrates photo-electron rates (e- s^-1 mm^-2 sr^-1) instead of radiance
+    (W mm^-2 sr^-1). Same channel names; spec e.g. "ms8+qe:icx204_endoscope". A set of camera
+    sensitivities (``response == "sensitivity"``, e.g. "rgb") already contains the silicon's spectral
+    QE, so it is scaled by the sensor's peak QE only.
+    """
+    photon_energy_j = PLANCK_J_S * LIGHT_SPEED_M_S / (WAVELENGTH_GRID_NM * 1e-9)
+    qe = quantum_efficiency(sensor)
+    factor = (qe.max() if filter_set.response == "sensitivity" else qe) / photon_energy_j
+    return FilterSet(spec=f"{filter_set.spec}+qe:{sensor.name}", names=filter_set.names,
+                     transmission=filter_set.transmission * factor, response=filter_set.response)
+
+
+def electron_rate(image: np.ndarray, camera: CameraConfig, sensor: SensorConfig) -> np.ndarray:
+    """(H, W, C) or (H, W) image rendered with the electron filter set -> mean e-/s per pixel, float32.
+
+    Camera equation for a distant object: irradiance E = pi L T / (4 N^2) (L in e- s^-1 mm^-2 sr^-1,
+    T = optics_transmission, N = f_number), times the pixel area (mm^2) and the relative
+    illumination ``camera.relative_illumination()`` (vignetting, (H, W)).
+    """
+    image = np.asarray(image, dtype=np.float32)
+    if image.ndim not in (2, 3) or image.shape[:2] != (camera.height_px, camera.width_px):
+        raise ValueError(f"image: expected shape ({camera.height_px}, {camera.width_px}[, C]), got {image.shape}")
+    pixel_area_mm2 = (camera.pixel_pitch_um * 1e-3) ** 2
+    etendue_mm2_sr = np.pi * sensor.optics_transmission / (4 * sensor.f_number ** 2) * pixel_area_mm2
+    factor = np.asarray(camera.relative_illumination(), dtype=np.float32) * np.float32(etendue_mm2_sr)
+    return image * (factor if image.ndim == 2 else factor[..., None])
+
+
+@lru_cache(maxsize=4)
+def fixed_patterns(sensor: SensorConfig, shape_hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """The sensor's fixed-pattern noise: (prnu_map (H, W), dsnu_map_e_per_s (H, W)), float32, read-only.
+
+    Pixel gain = 1 + prnu_map, prnu_map ~ N(0, prnu). Pixel dark current = dark_current + dsnu_map,
+    drawn from a gamma distribution with that mean and std dsnu_e_per_s (non-negative and skewed
+    to hot pixels, like real dark current), so dsnu_map has mean 0. Seeded by ``fpn_seed`` only:
+    the same sensor and shape give the same pattern (cached).
+    """
+    rng = np.random.default_rng(sensor.fpn_seed)
+    shape = tuple(int(n) for n in shape_hw)
+    prnu_map = (sensor.prnu * rng.standard_normal(shape)).astype(np.float32)
+    mean, std = sensor.dark_current_e_per_s, sensor.dsnu_e_per_s
+    dsnu_map = (rng.gamma((mean / std) ** 2, std ** 2 / mean, shape) - mean if std > 0
+                else np.zeros(shape)).astype(np.float32)
+    for a in (prnu_map, dsnu_map):
+        a.setflags(write=False)
+    return prnu_map, dsnu_map
+
+
+def expose(rate_e_per_s: np.ndarray, sensor: SensorConfig, exposure_s: float, *, seed: int) -> np.ndarray:
+    """Mean photo-electron rates (H, W) or (H, W, C), e-/s, >= 0 -> raw frame, uint16 DN, same shape.
+
+    Signal and dark electrons, mean = rate (1 + prnu_map) t + (dark_current + dsnu_map) t, get shot
+    noise: exact Poisson where the mean is below POISSON_MAX_MEAN_E (30 e-; see ``_poisson_counts``),
+    Gaussian with variance = mean above (the Poisson skewness is <= 0.18 there). Read noise
+    N(0, read_noise_e) is added, the sum clipped at the full well, and
+    DN = round(K e + black level) clipped to [0, 2^bit_depth - 1]. Temporal noise comes from
+    ``seed``, one independent random stream per block of rows (~BLOCK_ELEMENTS values), so a frame
+    depends on the seed and shape alone (not on THREADS); frames of different seeds are independent.
+    """
+    rate = np.ascontiguousarray(rate_e_per_s, dtype=np.float32)
+    if rate.ndim not in (2, 3):
+        raise ValueError(f"rate_e_per_s: expected shape (H, W) or (H, W, C), got {rate.shape}")
+    if not exposure_s > 0:
+        raise ValueError(f"exposure_s: expected a number > 0, got {exposure_s}")
+    prnu_map, dsnu_map = fixed_patterns(sensor, rate.shape[:2])
+    t = np.float32(exposure_s)
+    gain_t = (1 + prnu_map) * t                                     # (H, W), s
+    dark_e = (np.float32(sensor.dark_current_e_per_s) + dsnu_map) * t  # (H, W), e-
+    if rate.ndim == 3:
+        gain_t, dark_e = gain_t[..., None], dark_e[..., None]
+    out = np.empty(rate.shape, dtype=np.uint16)
+    block_rows = max(1, BLOCK_ELEMENTS // (rate.size // rate.shape[0]))
+    rows = [slice(r, r + block_rows) for r in range(0, rate.shape[0], block_rows)]
+    streams = np.random.SeedSequence(seed).spawn(len(rows))
+    workers = min(THREADS, len(rows))
+
+    def run(worker: int) -> None:  # blocks worker, worker + workers, ...: balanced over the frame
+        scratch = _Scratch()
+        for r, stream in zip(rows[worker::workers], streams[worker::workers], strict=True):
+            _expose_block(rate[r], gain_t[r], dark_e[r], sensor, np.random.default_rng(stream), out[r], scratch)
+
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        list(pool.map(run, range(workers)))
+    return out
+
+
+class _Scratch:
+    """One thread's work arrays, reused block after block: a fresh large array costs page faults."""
+
+    def __init__(self) -> None:
+        self._arrays: dict[str, np.ndarray] = {}
+
+    def __call__(self, name: str, shape: tuple[int, ...], dtype: type = np.float32) -> np.ndarray:
+        n = math.prod(shape)
+        a = self._arrays.get(name)
+        if a is None or a.size < n or a.dtype != dtype:
+            a = self._arrays[name] = np.empty(n, dtype=dtype)
+        return a[:n].reshape(shape)
+
+
+def _expose_block(rate: np.ndarray, gain_t: np.ndarray, dark_e: np.ndarray, sensor: SensorConfig,
+                  rng: np.random.Generator, out: np.ndarray, scratch: _Scratch) -> None:
+    """One block of rows of ``expose``, float32, in place in ``scratch``; writes ``out`` (uint16 DN)."""
+    shape = rate.shape
+    mean = np.multiply(rate, gain_t, out=scratch("mean", shape))
+    mean += dark_e                                            # mean electrons
+    poisson = np.less(mean, POISSON_MAX_MEAN_E, out=scratch("poisson", shape, np.bool_))
+    z = _standard_normal(shape, rng, scratch)
+    read = np.float32(sensor.read_noise_e)
+    e = scratch("e", shape)
+    if not poisson.all():                                     # Gaussian regime: shot + read noise, one normal
+        np.add(mean, read * read, out=e)
+        np.sqrt(e, out=e)
+        e *= z
+        e += mean
+    if poisson.any():                                         # Poisson regime: counts + read noise
+        counts = _poisson_counts(mean, poisson, rng, scratch)
+        z *= read
+        np.add(counts, z, out=e, where=poisson)
+    e *= np.float32(sensor.system_gain_dn_per_e)
+    e += np.float32(sensor.black_level_dn)
+    np.rint(e, out=e)
+    # rounding is monotonic, so clipping DN at round(K full_well + black) is clipping e- at the full well
+    np.clip(e, 0, sensor.saturation_dn, out=e)
+    out[...] = e
+
+
+def _standard_normal(shape: tuple[int, ...], rng: np.random.Generator, scratch: _Scratch) -> np.ndarray:
+    """N(0, 1) float32 samples by Box-Muller: ~3x faster than Generator.standard_normal in float32."""
+    n = math.prod(shape)
+    half = (n + 1) // 2
+    radius = rng.random(dtype=np.float32, out=scratch("radius", (half,)))
+    np.subtract(np.float32(1), radius, out=radius)           # (0, 1]: the log is finite
+    np.log(radius, out=radius)
+    radius *= np.float32(-2)
+    np.sqrt(radius, out=radius)
+    angle = rng.random(dtype=np.float32, out=scratch("angle", (half,)))
+    angle *= np.float32(2 * np.pi)
+    z = scratch("z", (2 * half,))
+    np.cos(angle, out=z[:half])
+    np.sin(angle, out=z[half:])
+    z[:half] *= radius
+    z[half:] *= radius
+    return z[:n].reshape(shape)
+
+
+def _poisson_counts(mean: np.ndarray, poisson: np.ndarray, rng: np.random.Generator, scratch: _Scratch) -> np.ndarray:
+    """Exact Poisson draws of ``mean`` (float32, contiguous) where ``poisson``: uint16 counts, 0 elsewhere.
+
+    Means below TINY_MEAN_E (the dark background of an auto-exposed SL frame: exposures of
+    microseconds) by thinning, ``_rare_counts``; below INVERSION_MAX_MEAN_E by CDF inversion, over
+    the whole block when they are many (dark frames at the frame time), else over those draws only;
+    the rest (3-30 e-: a few spot-edge pixels) by Generator.poisson.
+    """
+    shape, flat = mean.shape, mean.reshape(-1)
+    counts = scratch("counts", shape, np.uint16)
+    counts.fill(0)
+    flat_counts = counts.reshape(-1)
+    tiny = np.less(mean, TINY_MEAN_E, out=scratch("tiny", shape, np.bool_))
+    if tiny.any():
+        index, rare = _rare_counts(flat, tiny.reshape(-1), rng)
+        flat_counts[index] = rare
+    inverted = np.less(mean, INVERSION_MAX_MEAN_E, out=scratch("inverted", shape, np.bool_))
+    moderate = np.count_nonzero(poisson) - np.count_nonzero(inverted)
+    np.logical_xor(inverted, tiny, out=inverted)              # TINY_MEAN_E <= mean < INVERSION_MAX_MEAN_E
+    n = np.count_nonzero(inverted)
+    if 8 * n > inverted.size:
+        counts += _poisson_inversion(mean, inverted, rng, scratch)
+    elif n:
+        index = np.flatnonzero(inverted)
+        flat_counts[index] = _poisson_inversion(flat[index], None, rng, scratch)
+    if moderate:
+        index = np.flatnonzero(poisson & (mean >= INVERSION_MAX_MEAN_E))
+        flat_counts[index] = rng.poisson(flat[index])
+    return counts
+
+
+def _rare_counts(mean: np.ndarray, where: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Poisson draws of flat ``mean`` where ``where`` (means < TINY_MEAN_E): (indices, counts) of those > 0.
+
+    Thinning: every index is proposed with probability q = 1 - exp(-TINY_MEAN_E), the largest
+    P(X > 0) among them (a binomial number of distinct indices), and a proposal kept with
+    probability P(X > 0) / q: each index is kept with probability P(X > 0), independently. A kept
+    draw's count is 1 + Poisson(mean - t), t the first event of the Poisson process on [0, mean]
+    given one (CDF (1 - e^-t) / (1 - e^-mean), inverted): exact, at ~0.3 ns per draw.
+    """
+    q = -math.expm1(-TINY_MEAN_E)
+    proposed = rng.choice(mean.size, size=rng.binomial(mean.size, q), replace=False)
+    proposed = proposed[where[proposed]]
+    lam = mean[proposed].astype(np.float64)
+    hit = -np.expm1(-lam)                                     # P(X > 0)
+    kept = rng.random(proposed.size) * q < hit
+    index, lam, hit = proposed[kept], lam[kept], hit[kept]
+    first = -np.log1p(-rng.random(index.size) * hit)
+    return index, 1 + rng.poisson(np.maximum(lam - first, 0.0))  # >= 0 up to rounding
+
+
+def _poisson_inversion(mean: np.ndarray, where: np.ndarray | None, rng: np.random.Generator,
+                       scratch: _Scratch) -> np.ndarray:
+    """Poisson counts of ``mean`` (float32, contiguous, < INVERSION_MAX_MEAN_E) where ``where``
+    (None: everywhere), 0 elsewhere.
+
+    Inversion: X = #{k >= 0 : F(k) < u}, u uniform, the CDF F built term by term in float32
+    (p_k = p_{k-1} mean / k). While more than 1/8 of the draws are still searching (at most ~5
+    steps for means < 3), every draw takes the step; then only those left. ~3-8 ns per draw, 2.5-3x
+    less than Generator.poisson, for the dark background that fills most of an SL frame. A search
+    also ends where the float32 CDF stops growing (its rounding limit just below 1; a draw in
+    that ~1e-7 gap keeps the count reached): probabilities exact to ~1e-7. Returns uint16.
+    """
+    shape = mean.shape
+    u = rng.random(dtype=np.float32, out=scratch("u", shape))
+    if where is not None:
+        u *= where                                            # u = 0: no search, count 0
+    p = np.negative(mean, out=scratch("p", shape))
+    np.exp(p, out=p)                                          # P(X = 0)
+    cdf = scratch("cdf", shape)
+    cdf[...] = p
+    above = np.greater(u, cdf, out=scratch("above", shape, np.bool_))  # X > k, k = 0
+    counts = scratch("inversion_counts", shape, np.uint16)
+    counts[...] = above
+    k = 0
+    while 8 * np.count_nonzero(above) > above.size:          # dense phase: many draws still searching
+        k += 1
+        p *= mean
+        p *= np.float32(1 / k)
+        cdf += p
+        np.greater(u, cdf, out=above)
+        counts += above
+    left = np.flatnonzero(above)                              # sparse phase: the few left
+    lam, u, p, cdf = mean.ravel()[left], u.ravel()[left], p.ravel()[left], cdf.ravel()[left]
+    extra = np.zeros(left.size, dtype=np.uint16)
+    searching = np.ones(left.size, dtype=np.bool_)
+    while True:
+        k += 1
+        p *= lam * np.float32(1 / k)
+        grown = cdf + p
+        searching &= (u > grown) & (grown > cdf)              # X > k, unless the CDF stopped growing
+        if not searching.any():
+            break
+        extra += searching
+        cdf = grown
+    counts.reshape(-1)[left] += extra
+    return counts
+
+
+def auto_exposure(rate_e_per_s: np.ndarray, sensor: SensorConfig, *, target_fraction: float = 0.8) -> float:
+    """Exposure (s) that puts the brightest pixel at ``target_fraction`` of saturation, <= exposure_max_s.
+
+    Saturation: the full well or the ADC's range, whichever comes first (``saturation_e``).
+    Brightest pixel, robustly: the brightest pair of 4-neighbours (same channel) read at its
+    dimmer pixel, max over neighbours p, q of min(x_p, x_q). A lone outlier (a Monte Carlo
+    firefly, a hot pixel) is ignored; a spot's peak is read as its brightest neighbour (a few %
+    low for spots a few pixels wide). The mean dark current is added. For (H, W, C), one exposure
+    for all channels; call per channel for a filter wheel's per-band exposures.
+    """
+    if not 0 < target_fraction <= 1:
+        raise ValueError(f"target_fraction: expected a number in (0, 1], got {target_fraction}")
+    rate = np.asarray(rate_e_per_s, dtype=np.float32)
+    pairs = (np.minimum(rate[1:], rate[:-1]), np.minimum(rate[:, 1:], rate[:, :-1]))
+    peak = max((float(p.max()) for p in pairs if p.size), default=0.0) + sensor.dark_current_e_per_s
+    if peak <= 0:
+        return sensor.exposure_max_s
+    return min(sensor.exposure_max_s, target_fraction * sensor.saturation_e / peak)
+
+
+@dataclass(frozen=True, eq=False)
+class PhotonTransfer:
+    """EMVA 1288 photon-transfer results.
+
+    ``table``: per exposure, ascending, (n,) arrays ``exposure_s``, ``mu_y_dn`` / ``var_y_dn2``
+    (mean and temporal variance of the flat pair), ``mu_dark_dn`` / ``var_dark_dn2`` (the dark
+    pair), ``in_fit`` (bool, the points used for K).
+    """
+
+    gain_dn_per_e: float
+    read_noise_e: float
+    dark_current_e_per_s: float
+    saturation_dn: float          # mu_y - mu_dark at the maximum of the temporal variance
+    table: dict[str, np.ndarray]
+
+
+def _pair_statistics(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    """Mean and temporal variance var(A - B) / 2 (EMVA 1288) of two frames of the same scene, DN."""
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    return 0.5 * (a.mean() + b.mean()), 0.5 * float(np.var(a - b))
+
+
+def photon_transfer(frames_by_exposure: dict[float, tuple[np.ndarray, np.ndarray]],
+                    dark_by_exposure: dict[float, tuple[np.ndarray, np.ndarray]], *,
+                    linear_fraction: float = 0.7) -> PhotonTransfer:
+    """EMVA 1288 estimates from pairs of flat frames and pairs of dark frames at each exposure (s).
+
+    K: least-squares slope, through the origin, of var_y - var_dark against mu_y - mu_dark over the
+    points at most ``linear_fraction`` (70 %) of saturation, saturation being mu_y - mu_dark where
+    the temporal variance peaks. Read noise: sqrt(var_dark - 1/12) / K at the shortest exposure
+    (1/12 DN^2: quantisation; 0 if below). Dark current: slope of mu_dark against exposure, / K.
+    """
+    if set(frames_by_exposure) != set(dark_by_exposure) or len(frames_by_exposure) < 3:
+        raise ValueError("photon_transfer: expected flat and dark pairs at the same >= 3 exposures")
+    t = np.array(sorted(frames_by_exposure), dtype=np.float64)
+    mu_y, var_y = np.array([_pair_statistics(*frames_by_exposure[x]) for x in t]).T
+    mu_dark, var_dark = np.array([_pair_statistics(*dark_by_exposure[x]) for x in t]).T
+    signal, variance = mu_y - mu_dark, var_y - var_dark
+    saturation = float(signal[np.argmax(variance)])
+    in_fit = signal <= linear_fraction * saturation
+    if np.count_nonzero(in_fit) < 2:
+        raise ValueError(f"photon_transfer: fewer than 2 exposures below {linear_fraction:.0%} of saturation")
+    gain = float(np.sum(signal[in_fit] * variance[in_fit]) / np.sum(signal[in_fit] ** 2))
+    read_noise = math.sqrt(max(var_dark[0] - 1 / 12, 0.0)) / gain
+    dark_current = float(np.polyfit(t, mu_dark, 1)[0]) / gain
+    table = {"exposure_s": t, "mu_y_dn": mu_y, "var_y_dn2": var_y, "mu_dark_dn": mu_dark,
+             "var_dark_dn2": var_dark, "in_fit": in_fit}
+    return PhotonTransfer(gain_dn_per_e=gain, read_noise_e=read_noise, dark_current_e_per_s=dark_current,
+                          saturation_dn=saturation, table=table)
