@@ -88,8 +88,16 @@ def main() -> None:
     rows.append({"name": "camera.relative_illumination", **timed(camera.relative_illumination, args.runs)})
     rows.append({"name": "electron_rate (incl. relative_illumination)",
                  **timed(lambda: sensor.electron_rate(sl, camera, cfg), args.runs)})
+
+    radiance = sl / sensor.electron_rate(np.ones_like(sl), camera, cfg)  # the render whose rates are `sl`
+
+    def stage() -> None:  # what slsim.pipeline does for one filter-wheel stack: AE per band, one expose
+        rate = sensor.electron_rate(radiance, camera, cfg)
+        sensor.expose(rate, cfg, sensor.auto_exposure(rate, cfg, per_channel=True), seed=0)
+
+    rows.append({"name": "stage sl: electron_rate + auto_exposure per band + expose", **timed(stage, args.runs)})
     for r in rows:
-        if r["name"].startswith("expose") and "thread" not in r["name"]:
+        if r["name"].startswith(("expose", "stage")) and "thread" not in r["name"]:
             r["meets_target"] = r["median_ms"] <= TARGET_MS
 
     print(f"\n{'step, 1024 x 768 x 8':48} {'median ms':>10} {'min ms':>8}  target {TARGET_MS:.0f} ms")

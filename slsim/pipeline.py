@@ -130,21 +130,21 @@ def _expose(radiance: np.ndarray, groups: list[list[int]], camera: CameraConfig,
     """Sensor stage: electron-weighted radiance (H, W, C) -> (mean electrons, raw/processed DN arrays)."""
     rate = sensor_model.electron_rate(radiance, camera, sensor)
     bayer_rgb = mode == "snapshot" and rate.shape[2] == 3
-    exposures, electrons = [], np.empty_like(rate)
-    raw = np.empty(rate.shape[:2] if bayer_rgb else rate.shape, dtype=np.uint16)
-    for e, channels in enumerate(groups):
-        plane = bayer.mosaic(rate) if bayer_rgb else rate[..., channels]
-        # auto-exposure reads the channels themselves (a mosaic's neighbours are other colours)
-        t = exposure_s if exposure_s is not None else sensor_model.auto_exposure(rate[..., channels], sensor)
-        exposures.append(t)
-        electrons[..., channels] = rate[..., channels] * t
-        noisy = sensor_model.expose(plane, sensor, t, seed=_band_seed(seed, 1000 + e))
-        if bayer_rgb:
-            raw = noisy
-        else:
-            raw[..., channels] = noisy
+    # auto-exposure reads the channels themselves (a mosaic's neighbours are other colours)
+    if exposure_s is not None:
+        per_channel = np.full(rate.shape[2], exposure_s)
+    else:
+        per_channel = sensor_model.auto_exposure(rate, sensor, per_channel=mode == "sequential")
+        per_channel = np.broadcast_to(per_channel, (rate.shape[2],))
+    exposures = per_channel[[channels[0] for channels in groups]]
+    electrons = rate * per_channel.astype(np.float32)
+    noise_seed = _band_seed(seed, 1000)
+    if bayer_rgb:
+        raw = sensor_model.expose(bayer.mosaic(rate), sensor, float(exposures[0]), seed=noise_seed)
+    else:
+        raw = sensor_model.expose(rate, sensor, per_channel, seed=noise_seed)
     image_dn = bayer.demosaic(raw) if bayer_rgb else raw
-    return electrons, {"raw_dn": raw, "image_dn": image_dn, "exposure_s": np.array(exposures)}
+    return electrons, {"raw_dn": raw, "image_dn": image_dn, "exposure_s": exposures}
 
 
 def render_record(record: dict, *, progress: Progress | None = None) -> Frame:

@@ -200,8 +200,11 @@ def fixed_patterns(sensor: SensorConfig, shape_hw: tuple[int, int]) -> tuple[np.
     return prnu_map, dsnu_map
 
 
-def expose(rate_e_per_s: np.ndarray, sensor: SensorConfig, exposure_s: float, *, seed: int) -> np.ndarray:
+def expose(rate_e_per_s: np.ndarray, sensor: SensorConfig, exposure_s: float | np.ndarray, *,
+           seed: int) -> np.ndarray:
     """Mean photo-electron rates (H, W) or (H, W, C), e-/s, >= 0 -> raw frame, uint16 DN, same shape.
+
+    ``exposure_s``: one exposure, or (C,) exposures, one per channel (a filter wheel's bands).
 
     Signal and dark electrons, mean = rate (1 + prnu_map) t + (dark_current + dsnu_map) t, get shot
     noise: exact Poisson where the mean is below POISSON_MAX_MEAN_E (30 e-; see ``_poisson_counts``),
@@ -214,14 +217,14 @@ def expose(rate_e_per_s: np.ndarray, sensor: SensorConfig, exposure_s: float, *,
     rate = np.ascontiguousarray(rate_e_per_s, dtype=np.float32)
     if rate.ndim not in (2, 3):
         raise ValueError(f"rate_e_per_s: expected shape (H, W) or (H, W, C), got {rate.shape}")
-    if not exposure_s > 0:
-        raise ValueError(f"exposure_s: expected a number > 0, got {exposure_s}")
+    t = np.asarray(exposure_s, dtype=np.float32)
+    if not np.all(t > 0) or t.ndim > 1 or (t.ndim == 1 and (rate.ndim != 3 or len(t) != rate.shape[2])):
+        raise ValueError(f"exposure_s: expected a number > 0 or one per channel, got {exposure_s}")
     prnu_map, dsnu_map = fixed_patterns(sensor, rate.shape[:2])
-    t = np.float32(exposure_s)
-    gain_t = (1 + prnu_map) * t                                     # (H, W), s
-    dark_e = (np.float32(sensor.dark_current_e_per_s) + dsnu_map) * t  # (H, W), e-
+    gain, dark = 1 + prnu_map, np.float32(sensor.dark_current_e_per_s) + dsnu_map  # (H, W)
     if rate.ndim == 3:
-        gain_t, dark_e = gain_t[..., None], dark_e[..., None]
+        gain, dark = gain[..., None], dark[..., None]
+    gain_t, dark_e = gain * t, dark * t                             # s and e-, (H, W[, C])
     out = np.empty(rate.shape, dtype=np.uint16)
     block_rows = max(1, BLOCK_ELEMENTS // (rate.size // rate.shape[0]))
     rows = [slice(r, r + block_rows) for r in range(0, rate.shape[0], block_rows)]
@@ -397,7 +400,8 @@ def _poisson_inversion(mean: np.ndarray, where: np.ndarray | None, rng: np.rando
     return counts
 
 
-def auto_exposure(rate_e_per_s: np.ndarray, sensor: SensorConfig, *, target_fraction: float = 0.8) -> float:
+def auto_exposure(rate_e_per_s: np.ndarray, sensor: SensorConfig, *, target_fraction: float = 0.8,
+                  per_channel: bool = False) -> float | np.ndarray:
     """Exposure (s) that puts the brightest pixel at ``target_fraction`` of saturation, <= exposure_max_s.
 
     Saturation: the full well or the ADC's range, whichever comes first (``saturation_e``).
@@ -405,16 +409,23 @@ def auto_exposure(rate_e_per_s: np.ndarray, sensor: SensorConfig, *, target_frac
     dimmer pixel, max over neighbours p, q of min(x_p, x_q). A lone outlier (a Monte Carlo
     firefly, a hot pixel) is ignored; a spot's peak is read as its brightest neighbour (a few %
     low for spots a few pixels wide). The mean dark current is added. For (H, W, C), one exposure
-    for all channels; call per channel for a filter wheel's per-band exposures.
+    for all channels, or with ``per_channel`` a (C,) array: a filter wheel's per-band exposures.
     """
     if not 0 < target_fraction <= 1:
         raise ValueError(f"target_fraction: expected a number in (0, 1], got {target_fraction}")
     rate = np.asarray(rate_e_per_s, dtype=np.float32)
-    pairs = (np.minimum(rate[1:], rate[:-1]), np.minimum(rate[:, 1:], rate[:, :-1]))
-    peak = max((float(p.max()) for p in pairs if p.size), default=0.0) + sensor.dark_current_e_per_s
-    if peak <= 0:
-        return sensor.exposure_max_s
-    return min(sensor.exposure_max_s, target_fraction * sensor.saturation_e / peak)
+    if per_channel and rate.ndim != 3:
+        raise ValueError(f"per_channel: expected an (H, W, C) rate, got shape {rate.shape}")
+    x = np.ascontiguousarray(np.moveaxis(rate, 2, 0) if rate.ndim == 3 else rate[None])  # (C, H, W)
+    pairs = [p.reshape(len(x), -1).max(axis=1)
+             for p in (np.minimum(x[:, 1:], x[:, :-1]), np.minimum(x[:, :, 1:], x[:, :, :-1])) if p.size]
+    peak = (np.max(pairs, axis=0).astype(np.float64) if pairs else np.zeros(len(x))) + sensor.dark_current_e_per_s
+    if not per_channel:
+        peak = np.array([peak.max()])
+    with np.errstate(divide="ignore"):
+        exposure = np.where(peak > 0, np.minimum(sensor.exposure_max_s, target_fraction * sensor.saturation_e / peak),
+                            sensor.exposure_max_s)
+    return exposure if per_channel else float(exposure[0])
 
 
 @dataclass(frozen=True, eq=False)
