@@ -31,24 +31,17 @@ class ProgressBar:
         self.stream.flush()
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
-    return value
-
-
-def _non_negative_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
-    return value
+def _int_at_least(minimum: int):
+    """argparse type: an integer >= ``minimum``, with an error that says so."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {value}")
+        return value
+    return parse
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -57,12 +50,12 @@ def _parser() -> argparse.ArgumentParser:
     r = sub.add_parser("render", help="render one labelled SL frame of a scene")
     r.add_argument("scene", type=Path, help="scene TOML file (see scenes/)")
     r.add_argument("--camera", default="ms8", help="rgb, ms8, or a filter set file (.toml bands or .csv curves)")
-    r.add_argument("--spp", type=_positive_int, default=16, help="samples per pixel (default 16)")
-    r.add_argument("--seed", type=_non_negative_int, default=0, help="random seed (default 0)")
+    r.add_argument("--spp", type=_int_at_least(1), default=16, help="samples per pixel (default 16)")
+    r.add_argument("--seed", type=_int_at_least(0), default=0, help="random seed (default 0)")
     r.add_argument("--out", type=Path, required=True, help="output frame directory")
-    r.add_argument("--width", type=_positive_int, default=None,
+    r.add_argument("--width", type=_int_at_least(1), default=None,
                    help="image width in pixels (default 1024, or the --sensor camera's)")
-    r.add_argument("--height", type=_positive_int, default=None,
+    r.add_argument("--height", type=_int_at_least(1), default=None,
                    help="image height in pixels (default 768, or the --sensor camera's)")
     r.add_argument("--estimator", choices=("fibre", "film"), default="fibre",
                    help="spectral sampling: fibre-guided (default) or Mitsuba's film sampling (baseline)")

@@ -3,12 +3,13 @@
 * ``ProjectorEmitter``: one delta-position emitter for the whole probe. For a direction it finds the
   nearest beam on the hexagonal tangent-plane lattice analytically and returns that fibre's
   spectrum times the beam profile (no 127-light selection variance).
-* Spectral estimator ``"fibre"`` (default): a light pre-pass finds, per pixel, the fibres whose beams
-  can light it; each camera ray draws its 4 wavelengths from a mixture of those fibres' spectra and a
-  defensive share (projector emission + film sensitivity), and each channel is estimated as
-  L(lambda) F_c(lambda) / p(lambda). Unbiased for any scene; noise drops by orders of magnitude
-  because paths land inside the 1-9 nm fibre bands. Rays are generated here (OpenCV pinhole), and
-  ``integrator.sample`` of Mitsuba's ``path`` integrator does the transport.
+* Spectral estimator ``"fibre"`` (default): each camera ray is intersected with the scene first;
+  if its primary hit lies inside a beam, 3 of its 4 wavelengths are drawn from that fibre's
+  spectrum and 1 from a defensive density (projector emission + film sensitivity), weighted by
+  the mixture pdf (balance heuristic); each channel is estimated as L(lambda) F_c(lambda) /
+  p(lambda). Unbiased for any scene; noise drops by orders of magnitude because paths land inside
+  the 0.5-5 nm fibre bands. Rays are generated here (OpenCV pinhole with Brown-Conrady
+  distortion), and ``integrator.sample`` of Mitsuba's ``path`` integrator does the transport.
 * Estimator ``"film"``: Mitsuba's own ``specfilm`` wavelength sampling through ``mi.render`` (the
   baseline), and emitter ``"spots"``: 127 built-in ``spot`` emitters (the other baseline).
 
