@@ -59,7 +59,7 @@ def true_calibration(camera: CameraConfig, projector: Projector, scene: Scene) -
     return {
         "image_size_px": [camera.width_px, camera.height_px],
         "K": camera.K.tolist(),
-        "distortion": [0.0, 0.0, 0.0, 0.0, 0.0],  # OpenCV k1 k2 p1 p2 k3: the pinhole has none
+        "distortion": list(camera.distortion),  # OpenCV order k1 k2 p1 p2 k3
         "camera_pose": "identity: the camera frame is the world frame",
         "projector_centre_mm": scene.rig.centre_mm.tolist(),
         "projector_rotation": R.tolist(),

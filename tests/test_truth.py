@@ -102,3 +102,5 @@ def test_true_calibration_rays_pass_through_the_spots(projector):
     # each spot lies on its ray: the cross product of ray and offset vanishes
     np.testing.assert_allclose(np.linalg.norm(np.cross(rays, offset), axis=1), 0.0, atol=1e-9)
     np.testing.assert_allclose(np.array(calib["K"]), SMALL_CAMERA.K)
+    distorted = SMALL_CAMERA.__class__(width_px=256, height_px=192, distortion=ENDOSCOPE_DISTORTION)
+    assert true_calibration(distorted, projector, scene)["distortion"] == list(ENDOSCOPE_DISTORTION)
