@@ -11,6 +11,18 @@ Decoding stages so far (one module each; numpy in, numpy out, inputs never modif
 ``segment``     spot segmentation: H-maxima foreground mask, then ``SEGMENT_METHODS``:
                 "ncut" (the paper's normalized cut, eq. 2-3), "ncut_components", "watershed" (fast)
 ``synthetic``   spot images with known truth, for tests and benchmarks
+``geometry``    ``Calibration``: projection (cv2.projectPoints), fibre rays, epipolar distances, triangulation
+``filters``     ``FilterCurves``: filter sets from CSV curves / TOML bands / "rgb" / "ms8" (no slsim import)
+``reference``   ``ReferencePattern``: each fibre's reference-plane position and colour (from filters or a
+                labelled reference image)
+``identify``    ``identify`` (exported as ``identify_spots``): the paper's identification (Delaunay
+                neighbours, clockwise colour stacks, seeds, propagation by local registration,
+                rejection against the calibration)
+``metrics``     the paper's Sen/Pre of detection and identification against slsim truth
+``io``          ``read_frame``: slsim frame directories read with numpy/json; atomic output
+``decode``      ``decode_frame`` / ``decode_image``: the whole decoder; ``write_outputs`` (csv, json, figure)
+``cli``         ``slrecon decode FRAME_DIR --method ncut|fast --out DIR`` (``python -m slrecon.cli``)
+``synthetic_pattern``  probe-like calibrations and exact spot positions on planes/spheres, for tests
 
 Typical use on an (H, W, C) float image::
 
@@ -20,11 +32,28 @@ Typical use on an (H, W, C) float image::
 
 (``segment_spots`` is ``slrecon.segment.segment``, renamed here so that it does not hide the
 ``slrecon.segment`` module.)
+
+A whole frame::
+
+    from slrecon import decode_frame
+    res = decode_frame("out/demo", method="ncut")   # or "fast" (watershed)
+    res.identification.fibre_id, res.identification.confidence, res.metrics  # metrics: with slsim truth
 """
 from slrecon.preprocess import colour_vectors, remove_specular, smooth, spectral_angle
 from slrecon.segment import SEGMENT_METHODS, Segmentation, SegmentationWarning
 from slrecon.segment import segment as segment_spots
 from slrecon.wavelength import WavelengthLUT
+from slrecon.geometry import Calibration, load_calibration
+from slrecon.filters import FilterCurves, resolve_filter_set
+from slrecon.reference import ReferencePattern
+from slrecon.identify import Identification, IdentifyOptions
+from slrecon.identify import identify as identify_spots
+from slrecon.metrics import DecodeMetrics, decode_metrics
+from slrecon.io import read_frame
+from slrecon.decode import DecodeResult, decode_frame, decode_image, write_outputs
 
 __all__ = ["colour_vectors", "remove_specular", "smooth", "spectral_angle", "SEGMENT_METHODS", "Segmentation",
-           "SegmentationWarning", "segment_spots", "WavelengthLUT"]
+           "SegmentationWarning", "segment_spots", "WavelengthLUT", "Calibration", "load_calibration",
+           "FilterCurves", "resolve_filter_set", "ReferencePattern", "Identification", "IdentifyOptions",
+           "identify_spots", "DecodeMetrics", "decode_metrics", "read_frame", "DecodeResult", "decode_frame", "decode_image",
+           "write_outputs"]

@@ -1,0 +1,383 @@
+"""Light-pattern decoding of one SL image: pre-processing, spot segmentation, colour, wavelength,
+identification (paper Section 2.4), metrics against truth when the frame has it, and outputs.
+
+``decode_image`` works on any (H, W, C) image with a ``ReferencePattern``; ``decode_frame`` reads
+an slsim frame directory (slrecon.io), builds the reference from its calibration and filter set,
+decodes and scores it (slrecon.metrics); ``write_outputs`` writes ``spots.csv``, ``decode.json``
+and ``decode.png`` atomically (a temporary directory renamed into place).
+
+Per spot (after segmentation):
+
+* colour: the unit vector of the spot's summed channel values, each channel multiplied by
+  ``channel_scale`` (1 / its exposure time: a filter wheel exposes every band separately);
+* colour_sigma: its angular standard error, sqrt(sum_p |x_p,perp|^2) / |sum_p x_p| over the spot's
+  pixels x_p (x_perp: the part of a pixel's channel vector orthogonal to the spot colour, whose
+  sum is what noise adds to the colour's direction): a model-free estimate, shot and read noise
+  included;
+* wavelength: ``WavelengthLUT`` estimate from the filter curves (nm, with its uncertainty).
+
+Noise level for the segmentation: slrecon.segment estimates the pixel noise from neighbouring-pixel
+differences, which sees white noise only; a demosaiced Bayer image has spatially correlated noise
+(and integer DN are quantised), so that estimate is ~3.5x too low for the smoothed intensity and
+noise maxima pass the H-maxima test. ``decode_image`` measures the noise of the smoothed
+intensity directly (1.4826 x the median absolute deviation of the smoothed channel sum over the
+image; the spots are a minority of the pixels) and sets the segmentation's ``noise_k`` so that its
+H-maxima height is >= 4 sigma of that real noise (a maximum must then rise 1.5 h = 6 sigma above
+the background); never below segment's default 5 (x its own estimate).
+
+Spots smaller than ``min_area_fraction`` x the median spot area (and than ``min_area_px``) are
+dropped before identification: they are hot pixels or noise (a real spot covers ~250 px here).
+"""
+from __future__ import annotations
+
+import csv
+import io as _io
+import json
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from slrecon.filters import FilterCurves, filters_from_record
+from slrecon.geometry import Calibration
+from slrecon.identify import STAGES, Identification, IdentifyOptions, identify
+from slrecon.io import FrameData, calibration_from_meta, read_frame, write_dir_atomic
+from slrecon.metrics import DecodeMetrics, DetectionMatch, countable_fibres, decode_metrics
+from slrecon.preprocess import colour_vectors, remove_specular
+from slrecon.reference import DEFAULT_PLANE_Z_MM, ReferencePattern
+from slrecon.segment import segment
+from slrecon.wavelength import WavelengthLUT
+
+__all__ = ["DecodeResult", "decode_image", "decode_frame", "write_outputs", "plot_decode", "METHOD_ALIASES",
+           "DecodeError"]
+
+#: command-line method names -> slrecon.segment methods ("fast" is the watershed)
+METHOD_ALIASES = {"ncut": "ncut", "fast": "watershed", "watershed": "watershed", "ncut_components": "ncut_components"}
+
+
+class DecodeError(ValueError):
+    """Inputs that do not fit together (channel count vs filters/reference); names the field."""
+
+
+@dataclass(frozen=True, eq=False)
+class DecodeResult:
+    centroids_px: np.ndarray          # (N, 2) u, v
+    area_px: np.ndarray               # (N,)
+    intensity: np.ndarray             # (N,) summed channel sum (input units x px)
+    colour: np.ndarray                # (N, C) unit colour vectors (channel-scaled)
+    colour_sigma: np.ndarray          # (N,) rad
+    wavelength_nm: np.ndarray         # (N,)
+    wavelength_unc_nm: np.ndarray     # (N,)
+    identification: Identification
+    labels: np.ndarray                # (H, W) int32 segment labels, 1..N (after dropping tiny spots)
+    reference: ReferencePattern
+    method: str
+    channels: tuple[str, ...]
+    timings_s: dict
+    dropped_small: int = 0
+    metrics: DecodeMetrics | None = None
+    match: DetectionMatch | None = None
+    info: dict = field(default_factory=dict)
+    display: np.ndarray | None = None  # (H, W, C) channel-scaled image for the figure
+
+    @property
+    def n_spots(self) -> int:
+        return len(self.centroids_px)
+
+
+def _spot_colours(image, labels, n, scale):
+    """(colour (n, C), sigma (n,)) from the segment labels (module docstring)."""
+    C = image.shape[2]
+    lab = labels.ravel()
+    m = lab > 0
+    x = image.reshape(-1, C)[m].astype(np.float64) * scale[None, :]
+    k = lab[m] - 1
+    S = np.zeros((n, C))
+    np.add.at(S, k, x)
+    col = colour_vectors(S)
+    perp = x - np.einsum("ij,ij->i", x, col[k])[:, None] * col[k]
+    var = np.bincount(k, np.sum(perp**2, axis=1), minlength=n)
+    norm = np.linalg.norm(S, axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sigma = np.where(norm > 0, np.sqrt(var) / norm, np.pi / 2)
+    return col, sigma
+
+
+def _effective_noise_k(img: np.ndarray, noise_k: float = 5.0, real_k: float = 4.0) -> float:
+    """``noise_k`` corrected for correlated noise (module docstring)."""
+    from slrecon.preprocess import _blur
+    from slrecon.segment import _noise_sigma, _smoothing_gain
+
+    s = np.maximum(img.sum(axis=2, dtype=np.float64), 0.0)
+    step = max(1, int(np.sqrt(s.size / 65536)))
+    white = _noise_sigma(s, step) * _smoothing_gain(1.0, 7)
+    sm = _blur(s, 1.0, 7)[::step, ::step]
+    real = 1.4826 * float(np.median(np.abs(sm - np.median(sm))))
+    if not (white > 0 and np.isfinite(real)):
+        return noise_k
+    return max(noise_k, real_k * real / white)
+
+
+def decode_image(image: np.ndarray, reference: ReferencePattern, *, channel_scale=None, method: str = "ncut",
+                 filters: FilterCurves | None = None, identify_options: IdentifyOptions | None = None,
+                 specular: bool = True, min_area_px: int = 12, min_area_fraction: float = 0.1,
+                 segment_options: dict | None = None) -> DecodeResult:
+    """Decode one image (H, W, C) float (linear; black level removed) against ``reference``.
+
+    channel_scale : (C,) per-channel factors before colours are taken (default ones).
+    method : "ncut", "fast" (= "watershed") or "ncut_components". filters : for the wavelength
+    estimate (None: wavelengths NaN). specular : run the paper's highlight removal first.
+    """
+    image = np.asarray(image)
+    if image.ndim != 3:
+        raise DecodeError(f"image: expected (H, W, C), got shape {image.shape}")
+    C = image.shape[2]
+    if reference.n_channels != C:
+        raise DecodeError(f"image: has {C} channels but the reference/filter set has {reference.n_channels}")
+    if filters is not None and filters.n_channels != C:
+        raise DecodeError(f"filters: {filters.n_channels} channels ({', '.join(filters.names)}) but the image has {C}")
+    try:
+        seg_method = METHOD_ALIASES[method]
+    except KeyError:
+        raise DecodeError(f"method: expected one of {', '.join(METHOD_ALIASES)}, got {method!r}") from None
+    scale = np.ones(C) if channel_scale is None else np.asarray(channel_scale, dtype=np.float64).reshape(C)
+    img = image.astype(np.float32, copy=False)
+    timings = {}
+    t0 = time.perf_counter()
+    if specular:
+        img, _ = remove_specular(img)
+    t1 = time.perf_counter()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        options = dict(segment_options or {})
+        options.setdefault("noise_k", _effective_noise_k(img))
+        seg = segment(img, method=seg_method, **options)
+    seg_warnings = [str(w.message) for w in caught]
+    t2 = time.perf_counter()
+    labels = seg.labels
+    area = seg.area_px
+    keep = np.ones(seg.n_spots, dtype=bool)
+    if seg.n_spots:
+        limit = max(float(min_area_px), min_area_fraction * float(np.median(area)))
+        keep = area >= limit
+    dropped = int((~keep).sum())
+    if dropped:
+        new = np.zeros(seg.n_spots + 1, dtype=np.int32)
+        new[1:][keep] = np.arange(1, keep.sum() + 1, dtype=np.int32)
+        labels = new[labels]
+    n = int(keep.sum())
+    uv = seg.centroids_px[keep]
+    col, sig = _spot_colours(img, labels, n, scale)
+    if filters is not None and n:
+        lut = WavelengthLUT.from_filter_set(filters.transmission, filters.wavelength_nm)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            wl, unc = lut.estimate(col)
+    else:
+        wl, unc = np.full(n, np.nan), np.full(n, np.nan)
+    t3 = time.perf_counter()
+    ident = identify(uv, col, reference, colour_sigma=sig, intensity=seg.intensity[keep], options=identify_options)
+    t4 = time.perf_counter()
+    timings.update(preprocess=t1 - t0, segment=t2 - t1, colour=t3 - t2, identify=t4 - t3, total=t4 - t0)
+    return DecodeResult(centroids_px=uv, area_px=area[keep], intensity=seg.intensity[keep], colour=col,
+                        colour_sigma=sig, wavelength_nm=np.asarray(wl), wavelength_unc_nm=np.asarray(unc),
+                        identification=ident, labels=labels, reference=reference, method=method,
+                        channels=tuple(f"c{i}" for i in range(C)), timings_s=timings, dropped_small=dropped,
+                        info={"segment_method": seg_method, "segment_warnings": seg_warnings,
+                              "segment_noise_k": float(options["noise_k"]),
+                              "n_maxima": int(seg.n_maxima)},
+                        display=img * scale.astype(np.float32)[None, None, :])
+
+
+def decode_frame(frame, *, method: str = "ncut", filters: FilterCurves | None = None,
+                 calibration: Calibration | None = None, plane_z_mm: float = DEFAULT_PLANE_Z_MM,
+                 identify_options: IdentifyOptions | None = None, **kwargs) -> DecodeResult:
+    """Decode an slsim frame directory (or a FrameData). filters : default the frame record's filter
+    set; calibration : default the frame's. Scores against the frame's truth when it has one."""
+    fd = frame if isinstance(frame, FrameData) else read_frame(frame)
+    where = str(fd.path / "frame.json")
+    cal_warnings = []
+    if calibration is None:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            calibration = calibration_from_meta(fd.meta, where=where)
+        cal_warnings = [str(w.message) for w in caught]
+    if filters is None:
+        filters = filters_from_record(fd.record.get("filter_set"), where=f"{where}: record.filter_set")
+    C = fd.image.shape[2]
+    if filters.n_channels != C:
+        raise DecodeError(f"{filters.source or 'filters'}: {filters.n_channels} channels "
+                          f"({', '.join(filters.names)}) but {fd.path / 'arrays.npz'}: {fd.source} has {C} "
+                          f"({', '.join(fd.channels)})")
+    if calibration.centre_wavelength_nm is None:
+        raise DecodeError(f"{where}: calibration.centre_wavelength_nm: missing (needed for the reference colours)")
+    reference = ReferencePattern.from_calibration(calibration, filters, plane_z_mm=plane_z_mm)
+    res = decode_image(fd.image, reference, channel_scale=fd.channel_scale, method=method, filters=filters,
+                       identify_options=identify_options, **kwargs)
+    metrics = match = None
+    if fd.truth is not None and "u_px" in fd.truth["spots"]:
+        sp = fd.truth["spots"]
+        truth_uv = np.stack([sp["u_px"], sp["v_px"]], axis=1).astype(np.float64)
+        visible = np.asarray(sp["status"]) == "visible"
+        sensor = fd.record.get("sensor") or {}
+        read_noise = sensor.get("read_noise_e") if fd.meta.get("image_units", "").startswith("mean photo-electrons") \
+            else None
+        truth_img = fd.truth["image"] if fd.truth["image"] is not None else fd.image
+        countable = countable_fibres(visible, fd.truth["label"], truth_img, truth_uv_px=truth_uv,
+                                     read_noise_e=read_noise)
+        metrics, match = decode_metrics(res.centroids_px, res.identification.fibre, truth_uv, visible,
+                                        fd.truth["label"], countable)
+    info = dict(res.info)
+    info.update(frame=str(fd.path), image_source=fd.source, filters=filters.source,
+                calibration_warnings=cal_warnings, plane_z_mm=plane_z_mm)
+    return DecodeResult(**{**res.__dict__, "metrics": metrics, "match": match, "channels": fd.channels,
+                           "info": info})
+
+
+# --- outputs -----------------------------------------------------------------------------------------
+
+def _spots_csv(res: DecodeResult) -> str:
+    buf = _io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    ident = res.identification
+    head = ["spot", "u_px", "v_px", "area_px", "intensity"] + [f"colour_{c}" for c in res.channels] + \
+        ["colour_sigma_rad", "wavelength_nm", "wavelength_unc_nm", "fibre_id", "confidence", "stage"]
+    if res.match is not None:
+        head.append("truth_fibre_id")
+    w.writerow(head)
+    for i in range(res.n_spots):
+        row = [i, f"{res.centroids_px[i, 0]:.4f}", f"{res.centroids_px[i, 1]:.4f}", int(res.area_px[i]),
+               f"{res.intensity[i]:.6g}"] + [f"{v:.6f}" for v in res.colour[i]] + \
+              [f"{res.colour_sigma[i]:.6g}", f"{res.wavelength_nm[i]:.3f}", f"{res.wavelength_unc_nm[i]:.3f}",
+               int(ident.fibre_id[i]), f"{ident.confidence[i]:.4f}", STAGES[int(ident.stage[i])]]
+        if res.match is not None:
+            tf = int(res.match.truth_fibre[i])
+            row.append(int(res.reference.fibre_id[tf]) if tf >= 0 else -1)
+        w.writerow(row)
+    return buf.getvalue()
+
+
+def _json_safe(x):
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, (np.floating, float)):
+        return None if not np.isfinite(x) else float(x)
+    if isinstance(x, np.integer):
+        return int(x)
+    return x
+
+
+def decode_summary(res: DecodeResult) -> dict:
+    ident = res.identification
+    out = {"method": res.method, "channels": list(res.channels), "n_spots": res.n_spots,
+           "n_identified": ident.n_identified, "n_seeds": int(np.sum(ident.stage == 1)),
+           "dropped_small_spots": res.dropped_small, "timings_s": res.timings_s, **res.info}
+    out["metrics"] = res.metrics.to_dict() if res.metrics is not None else None
+    return _json_safe(out)
+
+
+def write_outputs(res: DecodeResult, out_dir, *, figure: bool = True) -> Path:
+    """spots.csv, decode.json and (``figure``) decode.png into ``out_dir``, atomically."""
+    def writer(tmp: Path):
+        (tmp / "spots.csv").write_text(_spots_csv(res))
+        (tmp / "decode.json").write_text(json.dumps(decode_summary(res), indent=1))
+        if figure:
+            plot_decode(res, tmp / "decode.png")
+
+    return write_dir_atomic(out_dir, writer)
+
+
+def _wavelength_rgb(wl_nm) -> np.ndarray:
+    """(N,) nm -> (N, 3) display colours (a spectral colormap over 420-750 nm)."""
+    import matplotlib
+
+    cmap = matplotlib.colormaps["nipy_spectral"]
+    x = np.clip((np.asarray(wl_nm, dtype=np.float64) - 400.0) / 380.0, 0.05, 0.95)
+    return np.asarray(cmap(np.nan_to_num(x, nan=0.5)))[:, :3]
+
+
+def _false_colour(display: np.ndarray, reference: ReferencePattern) -> np.ndarray:
+    """Channels -> display RGB: each channel painted with the colour of the wavelength it sees best."""
+    C = display.shape[2]
+    # the wavelength each channel responds to most, from the reference (fibre colours)
+    wl = reference.wavelength_nm
+    ok = np.isfinite(wl) & np.any(reference.colour != 0, axis=1)
+    if ok.any():
+        w4 = reference.colour[ok] ** 4
+        peak = (wl[ok] @ w4) / np.maximum(w4.sum(axis=0), 1e-12)
+    else:
+        peak = np.linspace(450, 700, C)
+    rgb = np.tensordot(np.clip(display, 0, None), _wavelength_rgb(peak), axes=([2], [0]))
+    top = np.percentile(rgb.max(axis=2), 99.9)
+    return np.clip(rgb / max(top, 1e-30), 0, 1) ** 0.6
+
+
+def plot_decode(res: DecodeResult, path, *, image: np.ndarray | None = None) -> None:
+    """A figure like the paper's Fig. 4: left the SL image with segment boundaries (white), the
+    Delaunay neighbour graph (red) and fibre labels; right the reference pattern with its graph
+    and labels; lines join each identified spot to its fibre in the reference (green: correct or
+    no truth, orange: wrong against the truth)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection
+    from matplotlib.patches import ConnectionPatch
+    from skimage.segmentation import find_boundaries
+
+    ident, ref = res.identification, res.reference
+    disp = image if image is not None else res.display
+    fig, (a0, a1) = plt.subplots(1, 2, figsize=(15, 7), facecolor="black")
+    for ax in (a0, a1):
+        ax.set_facecolor("black")
+        ax.set_xticks([])
+        ax.set_yticks([])
+    uv = res.centroids_px
+    if disp is not None:
+        rgb = _false_colour(np.asarray(disp, dtype=np.float32), ref)
+        rgb[find_boundaries(res.labels, mode="inner")] = 1.0
+        a0.imshow(rgb, interpolation="nearest")
+    if len(uv):
+        lo, hi = uv.min(axis=0) - 40, uv.max(axis=0) + 40
+        a0.set_xlim(lo[0], hi[0])
+        a0.set_ylim(hi[1], lo[1])
+    segs = [(uv[i], uv[j]) for i, n in enumerate(ident.neighbours) for j in n if j > i]
+    a0.add_collection(LineCollection(segs, colors="red", linewidths=0.6, alpha=0.8))
+    for i in range(res.n_spots):
+        if ident.fibre[i] >= 0:
+            a0.text(uv[i, 0] + 3, uv[i, 1] - 3, str(int(ident.fibre_id[i])), color="white", fontsize=6)
+    a0.set_title(f"SL image: {res.n_spots} spots, {ident.n_identified} identified ({res.method})", color="white")
+    ruv = ref.uv_px
+    okr = np.all(np.isfinite(ruv), axis=1)
+    a1.scatter(ruv[okr, 0], ruv[okr, 1], s=40, c=_wavelength_rgb(ref.wavelength_nm[okr]), edgecolors="white",
+               linewidths=0.3)
+    rsegs = [(ruv[i], ruv[j]) for i, n in enumerate(ident.reference_neighbours) for j in n if j > i]
+    a1.add_collection(LineCollection(rsegs, colors="red", linewidths=0.6, alpha=0.8))
+    for f in np.flatnonzero(okr):
+        a1.text(ruv[f, 0] + 2, ruv[f, 1] - 2, str(int(ref.fibre_id[f])), color="white", fontsize=6)
+    if okr.any():
+        lo, hi = ruv[okr].min(axis=0) - 20, ruv[okr].max(axis=0) + 20
+        a1.set_xlim(lo[0], hi[0])
+        a1.set_ylim(hi[1], lo[1])
+    a1.set_aspect("equal")
+    a1.set_title(f"reference pattern (plane z = {ref.plane_z_mm:g} mm)", color="white")
+    title = ""
+    if res.metrics is not None:
+        m = res.metrics
+        title = (f"detection Sen {100 * m.sen_d:.1f} % Pre {100 * m.pre_d:.1f} %   "
+                 f"identification Sen {100 * m.sen_i:.1f} % Pre {100 * m.pre_i:.1f} %")
+    fig.suptitle(title, color="white")
+    for i in np.flatnonzero(ident.fibre >= 0):
+        f = ident.fibre[i]
+        wrong = res.match is not None and res.match.truth_fibre[i] != f
+        con = ConnectionPatch(xyA=uv[i], coordsA=a0.transData, xyB=ruv[f], coordsB=a1.transData,
+                              color="orange" if wrong else "lime", linewidth=0.3 if not wrong else 0.8,
+                              alpha=0.35 if not wrong else 0.9)
+        fig.add_artist(con)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110, facecolor="black")
+    plt.close(fig)

@@ -1,0 +1,222 @@
+"""Camera-projector geometry of a calibrated SL system: projection, fibre rays, epipolar distances.
+
+Conventions (as slsim): camera frame = world frame, x right, y down, z forward, mm; pixel (row j,
+column i) has its centre at (u, v) = (i, j); lens distortion is OpenCV's (k1, k2, p1, p2, k3),
+applied with ``cv2.projectPoints``. The projector is a single centre of projection
+(``projector_centre_mm``) from which fibre f's beam leaves along the unit vector
+``ray_direction[f]`` (camera frame): its 3-D points are C + t d, t > 0.
+
+Fibre f's epipolar curve is the image of its ray: a straight line for a pinhole camera, a slightly
+bent curve with distortion. It is sampled here as a polyline of the projections of points on the
+ray at depths z (camera z) spaced uniformly in 1/z between ``z_range_mm`` (image position is
+close to linear in 1/z), and the epipolar distance of a spot is its distance to that polyline.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+__all__ = ["Calibration", "CalibrationError", "DEFAULT_Z_RANGE_MM", "load_calibration"]
+
+#: Depth range (camera z, mm) over which fibre rays are projected for the epipolar test: an
+#: endoscope's working range around the 100 mm working distance, wide enough for the sphere
+#: scene's backdrop at 170 mm.
+DEFAULT_Z_RANGE_MM = (20.0, 400.0)
+
+
+class CalibrationError(ValueError):
+    """A calibration dict/file that cannot be used; the message names the field."""
+
+
+def _array(d: dict, key: str, shape: tuple, where: str) -> np.ndarray:
+    if key not in d:
+        raise CalibrationError(f"{where}: {key}: missing")
+    try:
+        a = np.asarray(d[key], dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise CalibrationError(f"{where}: {key}: expected numbers of shape {shape}, got {d[key]!r:.60}") from exc
+    if len(shape) != a.ndim or any(s is not None and s != n for s, n in zip(shape, a.shape)):
+        raise CalibrationError(f"{where}: {key}: expected shape {tuple('N' if s is None else s for s in shape)}, "
+                               f"got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise CalibrationError(f"{where}: {key}: contains non-finite values")
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class Calibration:
+    """Camera intrinsics and the probe's rays (the fields of an slsim frame's ``calibration``).
+
+    K : (3, 3) intrinsic matrix, px. distortion : (5,) OpenCV k1 k2 p1 p2 k3. projector_centre_mm : (3,).
+    ray_direction : (F, 3) unit vectors, camera frame. centre_wavelength_nm : (F,) or None.
+    image_size_px : (width, height) or None. fibre_id : (F,) ids of the rays (default 0..F-1).
+    """
+
+    K: np.ndarray
+    distortion: np.ndarray
+    projector_centre_mm: np.ndarray
+    ray_direction: np.ndarray
+    centre_wavelength_nm: np.ndarray | None = None
+    image_size_px: tuple[int, int] | None = None
+    fibre_id: np.ndarray = field(default=None)
+
+    def __post_init__(self):
+        if self.fibre_id is None:
+            object.__setattr__(self, "fibre_id", np.arange(len(self.ray_direction)))
+
+    @classmethod
+    def from_dict(cls, d: dict, *, where: str = "calibration") -> Calibration:
+        """From a dict like ``frame.json``'s ``calibration`` (extra keys are ignored)."""
+        if not isinstance(d, dict):
+            raise CalibrationError(f"{where}: expected a JSON object, got {type(d).__name__}")
+        K = _array(d, "K", (3, 3), where)
+        dist = _array(d, "distortion", (None,), where) if "distortion" in d else np.zeros(5)
+        if dist.size not in (4, 5, 8, 12, 14):
+            raise CalibrationError(f"{where}: distortion: expected 4, 5, 8, 12 or 14 OpenCV coefficients, "
+                                   f"got {dist.size}")
+        centre = _array(d, "projector_centre_mm", (3,), where)
+        rays = _array(d, "ray_direction", (None, 3), where)
+        norm = np.linalg.norm(rays, axis=1)
+        if np.any(norm <= 0):
+            raise CalibrationError(f"{where}: ray_direction: zero-length direction")
+        wl = _array(d, "centre_wavelength_nm", (len(rays),), where) if "centre_wavelength_nm" in d else None
+        size = None
+        if d.get("image_size_px") is not None:
+            s = _array(d, "image_size_px", (2,), where)
+            size = (int(s[0]), int(s[1]))
+        ids = (_array(d, "fibre_id", (len(rays),), where).astype(np.int64) if "fibre_id" in d
+               else np.arange(len(rays)))
+        return cls(K=K, distortion=dist, projector_centre_mm=centre, ray_direction=rays / norm[:, None],
+                   centre_wavelength_nm=wl, image_size_px=size, fibre_id=ids)
+
+    def to_dict(self) -> dict:
+        out = {"K": self.K.tolist(), "distortion": self.distortion.tolist(),
+               "projector_centre_mm": self.projector_centre_mm.tolist(), "ray_direction": self.ray_direction.tolist(),
+               "fibre_id": self.fibre_id.tolist()}
+        if self.centre_wavelength_nm is not None:
+            out["centre_wavelength_nm"] = self.centre_wavelength_nm.tolist()
+        if self.image_size_px is not None:
+            out["image_size_px"] = list(self.image_size_px)
+        return out
+
+    @property
+    def n_fibres(self) -> int:
+        return len(self.ray_direction)
+
+    # --- projection ---------------------------------------------------------------------------------
+
+    def project(self, points_mm) -> np.ndarray:
+        """(N, 3) camera-frame points -> (N, 2) (u, v) px with K and distortion (cv2.projectPoints).
+        Points with z <= 0 give NaN."""
+        p = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
+        out = np.full((len(p), 2), np.nan)
+        front = p[:, 2] > 1e-9
+        if front.any():
+            uv, _ = cv2.projectPoints(p[front].reshape(-1, 1, 3), np.zeros(3), np.zeros(3), self.K, self.distortion)
+            out[front] = uv.reshape(-1, 2)
+        return out
+
+    def pixel_rays(self, uv) -> np.ndarray:
+        """(N, 2) pixels -> (N, 3) unit camera-ray directions (cv2.undistortPoints, iterated to 1e-12)."""
+        uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+        xy = cv2.undistortPoints(uv.reshape(-1, 1, 2), self.K, self.distortion, None, None, None,
+                                 criteria).reshape(-1, 2)
+        d = np.column_stack([xy, np.ones(len(xy))])
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+    def ray_points_at_depth(self, z_mm, fibres=None) -> np.ndarray:
+        """Points of the fibre rays at camera depth(s) z: (F, Z, 3) (NaN where a ray never reaches z)."""
+        fibres = np.arange(self.n_fibres) if fibres is None else np.asarray(fibres)
+        z = np.atleast_1d(np.asarray(z_mm, dtype=np.float64))
+        d = self.ray_direction[fibres]
+        c = self.projector_centre_mm
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (z[None, :] - c[2]) / d[:, 2:3]  # (F, Z)
+        t = np.where(t > 0, t, np.nan)
+        return c[None, None, :] + t[:, :, None] * d[:, None, :]
+
+    def epipolar_polylines(self, *, z_range_mm=DEFAULT_Z_RANGE_MM, n_samples: int = 48,
+                           fibres=None) -> tuple[np.ndarray, np.ndarray]:
+        """Each fibre's epipolar curve: (polylines (F, S, 2) px, depths (S,) mm), S = n_samples, depths
+        uniform in 1/z over ``z_range_mm`` (nearest first). Vertices behind the camera are NaN."""
+        z0, z1 = map(float, z_range_mm)
+        if not 0 < z0 < z1:
+            raise ValueError(f"epipolar_polylines: z_range_mm must be 0 < near < far, got {z_range_mm}")
+        if n_samples < 2:
+            raise ValueError(f"epipolar_polylines: n_samples must be >= 2, got {n_samples}")
+        z = 1.0 / np.linspace(1.0 / z0, 1.0 / z1, n_samples)
+        pts = self.ray_points_at_depth(z, fibres)
+        uv = self.project(pts.reshape(-1, 3)).reshape(pts.shape[0], pts.shape[1], 2)
+        return uv, z
+
+    def epipolar_distance(self, uv, *, fibres=None, z_range_mm=DEFAULT_Z_RANGE_MM, n_samples: int = 48,
+                          return_depth: bool = False):
+        """Distance (px) of each spot to each fibre's epipolar polyline: (N, F) float64.
+
+        uv : (N, 2) spot centroids. fibres : indices into the rays (default all). With
+        ``return_depth`` also (N, F) the depth (mm, camera z) at the closest point of the polyline
+        (interpolated in 1/z along the closest segment): the spot's depth if it is that fibre's.
+        """
+        uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        lines, z = self.epipolar_polylines(z_range_mm=z_range_mm, n_samples=n_samples, fibres=fibres)
+        a, b = lines[:, :-1, :], lines[:, 1:, :]  # (F, S-1, 2) segments
+        ab = b - a
+        len2 = np.einsum("fsk,fsk->fs", ab, ab)
+        ok = np.isfinite(len2)
+        len2 = np.where(ok & (len2 > 0), len2, 1.0)
+        ap = uv[:, None, None, :] - a[None]  # (N, F, S-1, 2)
+        t = np.clip(np.einsum("nfsk,fsk->nfs", ap, np.nan_to_num(ab)) / len2[None], 0.0, 1.0)
+        closest = a[None] + t[..., None] * ab[None]
+        d2 = np.sum((uv[:, None, None, :] - closest) ** 2, axis=-1)
+        d2 = np.where(ok[None], d2, np.inf)
+        s = np.argmin(d2, axis=2)  # (N, F)
+        dist = np.sqrt(np.take_along_axis(d2, s[..., None], axis=2)[..., 0])
+        if not return_depth:
+            return dist
+        tt = np.take_along_axis(t, s[..., None], axis=2)[..., 0]
+        inv = (1.0 / z[s]) * (1 - tt) + (1.0 / z[s + 1]) * tt
+        return dist, 1.0 / inv
+
+    def triangulate(self, uv, fibres) -> tuple[np.ndarray, np.ndarray]:
+        """Midpoint triangulation of spots with their fibres: ((N, 3) points mm, (N,) gap mm between
+        the camera ray and the fibre ray at their closest approach). NaN for a fibre index < 0."""
+        uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        fibres = np.asarray(fibres, dtype=np.int64)
+        out, gap = np.full((len(uv), 3), np.nan), np.full(len(uv), np.nan)
+        ok = fibres >= 0
+        if not ok.any():
+            return out, gap
+        r = self.pixel_rays(uv[ok])
+        d = self.ray_direction[fibres[ok]]
+        c = self.projector_centre_mm
+        # minimise |s r - (c + t d)|: [r.r, -r.d; r.d, -d.d] [s, t] = [r.c, d.c]
+        rd = np.einsum("ij,ij->i", r, d)
+        rc, dc = r @ c, d @ c
+        den = 1.0 - rd**2
+        den = np.where(np.abs(den) > 1e-12, den, np.nan)
+        s = (rc - rd * dc) / den
+        t = (rd * rc - dc) / den
+        p1, p2 = s[:, None] * r, c + t[:, None] * d
+        out[ok] = 0.5 * (p1 + p2)
+        gap[ok] = np.linalg.norm(p1 - p2, axis=1)
+        return out, gap
+
+
+def load_calibration(path) -> Calibration:
+    """A calibration JSON file: either the calibration object itself or a frame.json-like file with a
+    ``calibration`` key. Raises CalibrationError naming the file and field."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise CalibrationError(f"{path}: not found") from None
+    except (OSError, json.JSONDecodeError) as exc:
+        raise CalibrationError(f"{path}: not readable JSON ({exc})") from None
+    if isinstance(data, dict) and "calibration" in data and "K" not in data:
+        return Calibration.from_dict(data["calibration"], where=f"{path}: calibration")
+    return Calibration.from_dict(data, where=str(path))

@@ -1,0 +1,686 @@
+"""Spot identification: which fibre made each detected spot (paper Section 2.4, steps 1-5).
+
+Inputs: the detected spots (centroids (N, 2) px, unit colour vectors (N, C), optionally each
+colour's angular uncertainty) and a ``ReferencePattern`` (each fibre's reference-plane position,
+colour and ray). Steps, as the paper's, with the calibration used as a constraint throughout:
+
+0. Epipolar candidates (the strongest geometric cue, applied up front): spot s can be fibre f
+   only if its centroid lies within ``epipolar_tol_px`` of f's epipolar curve (the projection of
+   f's ray over the depth range ``z_range_mm``, a polyline, see slrecon.geometry).
+1. Neighbours (``delaunay_neighbours``): Delaunay triangulation (scipy.spatial.Delaunay) of the
+   detected centroids and of the reference positions; edges much longer than the local spacing
+   are dropped (hull slivers).
+2. Colour stacks (``neighbour_stacks``): each spot's colour vector and the stack of its neighbours'
+   colour vectors in clockwise order. Convention: image coordinates, u right, v DOWN; neighbours are
+   sorted by increasing angle atan2(v_n - v_s, u_n - u_s) in (-pi, pi], i.e. starting just clockwise
+   of the -u direction (west) and turning west -> north (up, -v) -> east -> south: clockwise as the
+   image is displayed.
+3. Seeds (unique initial matches): for every spot and every epipolar candidate fibre, the cost
+   c = (theta_sf / sigma_s)^2 + stack cost, where theta is the spectral angle (eq. 1) and the stack
+   cost is the best alignment of the spot's neighbour stack with the fibre's over all cyclic shifts
+   (a small dynamic programme that allows missing neighbours, gap cost g = cap / 2; a neighbour pair
+   costs min((theta / sigma)^2, cap), and cap when the neighbour cannot be that fibre by the
+   epipolar test). Confidence = the candidate's share of exp(-c / 2) among all candidates plus a
+   "none of them" hypothesis of cost ``none_cost`` per compared vector. A seed must have
+   confidence >= ``seed_min_confidence``, >= ``seed_min_support`` neighbours matched better than
+   the cap, colour within ``max_colour_sigma``, and be the mutual best (the fibre's best spot).
+4. Propagation (best-first): an unidentified spot next to identified ones is predicted by a local
+   registration fitted to the identified spots around it (its identified Delaunay neighbours when
+   there are >= 2, else also their identified neighbours; the nearest 8). ``registration="image"``
+   (default, the paper's): the reference positions mapped onto the image by an affine transform
+   with >= 3 well-spread pairs, a similarity with 2, a translation plus the global similarity's
+   rotation and scale with 1 ("local rigid registration" generalised to the stretch a depth
+   change causes along the epipolar lines); each candidate fibre's predicted position is its
+   mapped reference position. ``registration="depth"``: the neighbours' inverse depths (from their
+   fibres' rays) fitted by a plane in (u, v) (>= 3, when they lie on one planar patch) or their
+   median, and each candidate fibre's predicted position is its ray's projection at that depth
+   (a local 3-D registration; equally good on the test scenes). Candidate cost
+   (r / sigma_pos)^2 + (theta / sigma_s)^2, r = distance of the spot to the fibre's predicted
+   position in units of the local spot spacing; confidence as in 3 (softmax with a none
+   hypothesis). The most confident spot is identified first (priority queue); it must reach
+   ``prop_min_confidence`` with r <= ``max_pos_residual``. When propagation stops, new seeds are
+   looked for among the spots and fibres left (another region, e.g. a background surface), and
+   propagation restarts.
+4b. Split spots (when the spots' intensities are given): a beam cut by an occluding edge makes
+   two spots of its colour on its epipolar curve; the fibre goes to the brighter one, which holds
+   the beam's centre (``resolve_splits``).
+5. Rejection against the calibration (``reject_inconsistent``): a spot-fibre pair is removed when
+   the spot lies farther than ``epipolar_tol_px`` from the fibre's epipolar curve
+   (``reject_epipolar``), and when it disagrees with its identified neighbourhood: the local
+   registration fitted to its identified neighbours (without it) misses it by more than
+   ``reject_pos_residual`` spacings (worst first, repeated). Removed spots are then offered to
+   propagation once more, without the fibre they were rejected from.
+
+Output: ``Identification`` with ``fibre`` (N,) (index into the reference/calibration rays, -1: not
+identified), ``fibre_id`` (the reference's ids) and ``confidence`` (N,) in [0, 1] (0 when not
+identified): the softmax share at acceptance, i.e. the probability of the chosen fibre among the
+candidates under the cost model.
+"""
+from __future__ import annotations
+
+import heapq
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from scipy.spatial import Delaunay, QhullError
+
+from slrecon.geometry import DEFAULT_Z_RANGE_MM
+from slrecon.preprocess import colour_vectors
+from slrecon.reference import ReferencePattern
+
+__all__ = ["IdentifyOptions", "Identification", "identify", "delaunay_neighbours", "neighbour_stacks",
+           "epipolar_candidates", "stack_costs", "reject_epipolar", "reject_inconsistent", "STAGES"]
+
+#: stage codes of ``Identification.stage``
+STAGES = {0: "none", 1: "seed", 2: "propagated"}
+
+
+@dataclass(frozen=True)
+class IdentifyOptions:
+    epipolar_tol_px: float = 4.0          # max distance of a spot to its fibre's epipolar curve, px
+    z_range_mm: tuple[float, float] = DEFAULT_Z_RANGE_MM  # depth range of the epipolar curves, mm
+    colour_floor_rad: float = 0.01        # systematic colour error added to each spot's sigma, rad
+    max_edge_factor: float = 2.5          # Delaunay edges > this x the smaller median incident edge go
+    stack_cap: float = 9.0                # cost cap of one neighbour pair ((3 sigma)^2); gaps cost cap / 2
+    none_cost: float = 8.0                # "none of the candidates" cost per compared colour vector
+    seed_min_confidence: float = 0.99
+    seed_min_support: int = 3             # neighbours that must match (cost < cap) for a seed
+    max_colour_sigma: float = 4.0         # a spot's colour may be at most this many sigma from its fibre's
+    pos_sigma: tuple[float, float, float] = (0.12, 0.2, 0.3)  # prediction sigma, spacings: affine, similarity, 1 pair
+    prop_min_confidence: float = 0.9
+    max_pos_residual: float = 0.45        # spacings
+    reject_pos_residual: float = 0.5      # spacings (leave-one-out registration)
+    max_rounds: int = 6                   # seed + propagation rounds
+    max_seeds: int | None = None          # keep at most this many seeds per round (most confident first)
+    split_spots: bool = True              # step 4b (needs the spots' intensity)
+    split_max_spacings: float = 8.0       # how far apart the two pieces of a split beam may lie
+    registration: str = "image"           # propagation's local registration: "depth" or "image" (step 4)
+
+
+@dataclass(frozen=True, eq=False)
+class Identification:
+    """fibre : (N,) int64 ray index (-1: none); fibre_id : (N,) the reference's fibre ids (-1: none);
+    confidence : (N,) float64 in [0, 1]; stage : (N,) int8 (STAGES); neighbours : the image's
+    Delaunay neighbour lists (clockwise); reference_neighbours : the reference's;
+    epipolar_px : (N, F) epipolar distance of each spot to each fibre's curve."""
+
+    fibre: np.ndarray
+    fibre_id: np.ndarray
+    confidence: np.ndarray
+    stage: np.ndarray
+    neighbours: list = field(default_factory=list)
+    reference_neighbours: list = field(default_factory=list)
+    epipolar_px: np.ndarray | None = None
+
+    @property
+    def n_identified(self) -> int:
+        return int(np.sum(self.fibre >= 0))
+
+
+# --- step 1 and 2: neighbours and stacks -----------------------------------------------------------------
+
+def delaunay_neighbours(points, *, max_edge_factor: float | None = 2.5) -> list[np.ndarray]:
+    """Neighbours of each point from a Delaunay triangulation, each list in clockwise order.
+
+    points : (N, 2) (u, v) image coordinates (NaN rows get no neighbours). Returns N int64 arrays.
+    Clockwise: sorted by increasing atan2(v_n - v_s, u_n - u_s) in (-pi, pi] with v pointing down
+    (west, north, east, south on the displayed image). An edge longer than ``max_edge_factor`` x the
+    smaller of its two end points' typical edge lengths (the median length of the Delaunay edges at
+    each point) is dropped (None keeps all): hull slivers and edges to isolated outliers go, the
+    edges across a missing spot (2 spacings) stay, and a tiny fragment next to a spot does not
+    cut that spot's other edges.
+    Fewer than 3 points or collinear points: consecutive points along the principal axis.
+    """
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    n = len(p)
+    ok = np.flatnonzero(np.all(np.isfinite(p), axis=1))
+    edges: set[tuple[int, int]] = set()
+    if len(ok) >= 3:
+        try:
+            tri = Delaunay(p[ok])
+            for s in tri.simplices:
+                a, b, c = ok[s]
+                edges.update({(min(a, b), max(a, b)), (min(b, c), max(b, c)), (min(a, c), max(a, c))})
+        except QhullError:
+            pass
+    if not edges and len(ok) >= 2:  # collinear or 2 points: chain along the main axis
+        q = p[ok] - p[ok].mean(axis=0)
+        axis = np.linalg.svd(q, full_matrices=False)[2][0]
+        order = ok[np.argsort(q @ axis)]
+        edges = {(min(a, b), max(a, b)) for a, b in zip(order[:-1], order[1:])}
+    e = np.array(sorted(edges), dtype=np.int64).reshape(-1, 2)
+    if len(e) and max_edge_factor is not None:
+        length = np.linalg.norm(p[e[:, 0]] - p[e[:, 1]], axis=1)
+        inc = np.concatenate([e[:, 0], e[:, 1]])
+        ln2 = np.concatenate([length, length])
+        order = np.lexsort((ln2, inc))
+        inc, ln2 = inc[order], ln2[order]
+        start = np.searchsorted(inc, np.arange(n), side="left")
+        stop = np.searchsorted(inc, np.arange(n), side="right")
+        typical = np.full(n, np.inf)
+        has = stop > start
+        mid = (start + stop - 1) // 2
+        typical[has] = 0.5 * (ln2[mid[has]] + ln2[(start + stop)[has] // 2])  # median incident edge
+        e = e[length <= max_edge_factor * np.minimum(typical[e[:, 0]], typical[e[:, 1]])]
+    nbrs: list[list[int]] = [[] for _ in range(n)]
+    for a, b in e:
+        nbrs[a].append(b)
+        nbrs[b].append(a)
+    out = []
+    for i in range(n):
+        if not nbrs[i]:
+            out.append(np.zeros(0, dtype=np.int64))
+            continue
+        j = np.array(nbrs[i], dtype=np.int64)
+        d = p[j] - p[i]
+        out.append(j[np.argsort(np.arctan2(d[:, 1], d[:, 0]), kind="stable")])
+    return out
+
+
+def neighbour_stacks(colours, neighbours) -> list[np.ndarray]:
+    """Step 2: each spot's (k_i, C) stack of its neighbours' colour vectors, clockwise."""
+    c = np.asarray(colours, dtype=np.float64)
+    return [c[n] for n in neighbours]
+
+
+def _angle(a, b):
+    """Spectral angle between unit vectors a (..., C) and b (..., C), stable for small angles."""
+    return 2.0 * np.arctan2(np.linalg.norm(a - b, axis=-1), np.linalg.norm(a + b, axis=-1))
+
+
+def epipolar_candidates(uv, reference: ReferencePattern, *, tol_px: float = 4.0,
+                        z_range_mm=DEFAULT_Z_RANGE_MM) -> tuple[np.ndarray, np.ndarray]:
+    """((N, F) epipolar distance px, (N, F) bool candidate mask = distance <= tol_px and the
+    fibre is valid in the reference)."""
+    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+    if len(uv) == 0:
+        z = np.zeros((0, reference.n_fibres))
+        return z, z.astype(bool)
+    dist = reference.calibration.epipolar_distance(uv, z_range_mm=z_range_mm)
+    return dist, (dist <= tol_px) & reference.valid[None, :]
+
+
+# --- step 3: stack comparison with cyclic shifts ---------------------------------------------------------
+
+def stack_costs(spot_stack_idx, fibre_stack_idx, cost_matrix, *, cap: float) -> tuple[np.ndarray, np.ndarray]:
+    """Best cyclic alignment of neighbour stacks, for P (spot, fibre) pairs at once.
+
+    spot_stack_idx : (P, M) indices of each spot's neighbours (clockwise, -1 padded);
+    fibre_stack_idx : (P, M) indices of each fibre's reference neighbours (clockwise, -1 padded);
+    cost_matrix : callable (spot indices (...), fibre indices (...)) -> costs (...) of pairing
+    neighbour spot n with neighbour fibre g (already capped at ``cap``).
+    Every cyclic shift k of the fibre stack is aligned with the spot stack by dynamic programming
+    (match: the pair cost; gap, a neighbour seen on one side only: cap / 2). Returns ((P,) the
+    lowest total cost over shifts, (P,) the number of pairs matched below the cap in that alignment).
+    """
+    a = np.asarray(spot_stack_idx)
+    b = np.asarray(fibre_stack_idx)
+    P, M = a.shape
+    if P == 0:
+        return np.zeros(0), np.zeros(0, dtype=np.int64)
+    chunk = max(1, 2**21 // max(M, 1) ** 3)  # bound the (P, M, M, M) work arrays (~16 MB each)
+    if P > chunk:
+        parts = [_stack_costs(a[i:i + chunk], b[i:i + chunk], cost_matrix, cap) for i in range(0, P, chunk)]
+        return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+    return _stack_costs(a, b, cost_matrix, cap)
+
+
+def _stack_costs(a, b, cost_matrix, cap):
+    P, M = a.shape
+    p_len = (a >= 0).sum(axis=1)
+    q_len = (b >= 0).sum(axis=1)
+    gap = cap / 2.0
+    k = np.arange(M)
+    j = np.arange(M)
+    # shifted fibre stacks: (P, K, M), entry (k, j) = b[(j + k) mod q] for j < q, else -1
+    q_safe = np.maximum(q_len, 1)
+    idx = (j[None, None, :] + k[None, :, None]) % q_safe[:, None, None]
+    bs = np.take_along_axis(np.broadcast_to(b[:, None, :], (P, M, M)), idx, axis=2)
+    bs = np.where(j[None, None, :] < q_len[:, None, None], bs, -1)
+    valid_k = k[None, :] < q_safe[:, None]
+    # pair costs (P, K, M_i, M_j)
+    ai = np.broadcast_to(a[:, None, :, None], (P, M, M, M))
+    bj = np.broadcast_to(bs[:, :, None, :], (P, M, M, M))
+    both = (ai >= 0) & (bj >= 0)
+    pc = np.full((P, M, M, M), np.inf)
+    pc[both] = cost_matrix(ai[both], bj[both])
+    # DP over (i, j); padded entries are skipped for free
+    INF = np.inf
+    D = np.full((P, M, M + 1, M + 1), INF)
+    G = np.zeros((P, M, M + 1, M + 1), dtype=np.int64)  # good matches along the best path
+    D[:, :, 0, 0] = 0.0
+    a_real = (a >= 0)[:, None, :]           # (P, 1, M)
+    b_real = bs >= 0                        # (P, K, M)
+    for i in range(M + 1):
+        for jj in range(M + 1):
+            if i == 0 and jj == 0:
+                continue
+            best = np.full((P, M), INF)
+            good = np.zeros((P, M), dtype=np.int64)
+            if i > 0:  # gap in the fibre stack (spot neighbour i-1 unmatched)
+                step = np.where(a_real[:, :, i - 1], gap, 0.0)
+                cand = D[:, :, i - 1, jj] + step
+                better = cand < best
+                best = np.where(better, cand, best)
+                good = np.where(better, G[:, :, i - 1, jj], good)
+            if jj > 0:  # gap in the spot stack
+                step = np.where(b_real[:, :, jj - 1], gap, 0.0)
+                cand = D[:, :, i, jj - 1] + step
+                better = cand < best
+                best = np.where(better, cand, best)
+                good = np.where(better, G[:, :, i, jj - 1], good)
+            if i > 0 and jj > 0:
+                c = pc[:, :, i - 1, jj - 1]
+                cand = D[:, :, i - 1, jj - 1] + c
+                better = cand < best
+                best = np.where(better, cand, best)
+                good = np.where(better, G[:, :, i - 1, jj - 1] + (c < cap), good)
+            D[:, :, i, jj] = best
+            G[:, :, i, jj] = good
+    total = np.where(valid_k, D[:, :, M, M], INF)
+    kbest = np.argmin(total, axis=1)
+    cost = total[np.arange(P), kbest]
+    support = G[np.arange(P), kbest, M, M]
+    empty = (p_len == 0) | (q_len == 0)
+    cost = np.where(empty, gap * np.maximum(p_len, q_len), cost)
+    support = np.where(empty, 0, support)
+    return cost, support
+
+
+# --- step 4: local registration --------------------------------------------------------------------------
+
+def _fit_similarity(src, dst):
+    """Least-squares similarity dst ~ s R src + t: returns (2, 3) matrix."""
+    ms, md = src.mean(axis=0), dst.mean(axis=0)
+    a, b = src - ms, dst - md
+    var = np.sum(a**2)
+    if var <= 1e-12:
+        return None
+    sxx = np.sum(a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1])
+    sxy = np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])
+    c, s = sxx / var, sxy / var
+    A = np.array([[c, -s], [s, c]])
+    return np.column_stack([A, md - A @ ms])
+
+
+def _fit_affine(src, dst):
+    """Least-squares affine (2, 3), or None when the source points are (nearly) collinear."""
+    if len(src) < 3:
+        return None
+    ms = src.mean(axis=0)
+    a = src - ms
+    sv = np.linalg.svd(a, compute_uv=False)
+    if sv[1] < 0.35 * sv[0] or sv[1] < 1e-9:  # too thin a spread to fix the second axis
+        return None
+    X = np.column_stack([src, np.ones(len(src))])
+    T, *_ = np.linalg.lstsq(X, dst, rcond=None)
+    return T.T
+
+
+def _apply(T, pts):
+    return pts @ T[:, :2].T + T[:, 2]
+
+
+class _State:
+    """Mutable identification state shared by the steps."""
+
+    def __init__(self, uv, colours, sigma, ref: ReferencePattern, opts: IdentifyOptions):
+        self.uv, self.col, self.sigma, self.ref, self.o = uv, colours, sigma, ref, opts
+        self.N, self.F = len(uv), ref.n_fibres
+        self.ref_uv = ref.uv_px
+        self.ref_col = ref.colour
+        if self.N:
+            self.epi, self.depth = ref.calibration.epipolar_distance(uv, z_range_mm=opts.z_range_mm, return_depth=True)
+        else:
+            self.epi = self.depth = np.zeros((0, ref.n_fibres))
+        self.cand = (self.epi <= opts.epipolar_tol_px) & ref.valid[None, :]
+        # image shift along an epipolar line per unit of inverse depth, px mm (fx x baseline)
+        c = ref.calibration.projector_centre_mm
+        self.px_per_inverse_depth = float(ref.calibration.K[0, 0] * max(np.hypot(c[0], c[1]), 1e-9))
+        self.nbrs = delaunay_neighbours(uv, max_edge_factor=opts.max_edge_factor)
+        ref_pts = np.where(ref.valid[:, None], ref.uv_px, np.nan)
+        self.ref_nbrs = delaunay_neighbours(ref_pts, max_edge_factor=opts.max_edge_factor)
+        self.spacing = np.array([np.median(np.linalg.norm(uv[n] - uv[i], axis=1)) if len(n) else np.nan
+                                 for i, n in enumerate(self.nbrs)])
+        good = np.isfinite(self.spacing)
+        fallback = float(np.median(self.spacing[good])) if good.any() else 1.0
+        self.spacing = np.where(good, self.spacing, fallback)
+        self.fibre = np.full(self.N, -1, dtype=np.int64)
+        self.spot = np.full(self.F, -1, dtype=np.int64)
+        self.conf = np.zeros(self.N)
+        self.stage = np.zeros(self.N, dtype=np.int8)
+        self.banned: set[tuple[int, int]] = set()
+        self.colour_cost = self._colour_cost_matrix()
+
+    def _colour_cost_matrix(self):
+        """(N, F) (theta / sigma)^2 for every spot and fibre (inf where not an epipolar candidate)."""
+        if self.N == 0:
+            return np.zeros((0, self.F))
+        theta = _angle(self.col[:, None, :], self.ref_col[None, :, :])
+        cost = (theta / self.sigma[:, None]) ** 2
+        return np.where(self.cand, cost, np.inf)
+
+    def assign(self, s, f, conf, stage):
+        self.fibre[s], self.spot[f], self.conf[s], self.stage[s] = f, s, conf, stage
+
+    def unassign(self, s):
+        f = self.fibre[s]
+        if f >= 0:
+            self.spot[f] = -1
+        self.fibre[s], self.conf[s], self.stage[s] = -1, 0.0, 0
+
+    # --- step 3 ---
+    def seeds(self) -> int:
+        o = self.o
+        free_s = np.flatnonzero(self.fibre < 0)
+        if free_s.size == 0:
+            return 0
+        cc = self.colour_cost[free_s].copy()
+        cc[:, self.spot >= 0] = np.inf
+        for s, f in self.banned:
+            where = np.flatnonzero(free_s == s)
+            if where.size:
+                cc[where[0], f] = np.inf
+        rows, fibres = np.nonzero(np.isfinite(cc))
+        if rows.size == 0:
+            return 0
+        spots = free_s[rows]
+        M = max(max((len(n) for n in self.nbrs), default=0), max((len(n) for n in self.ref_nbrs), default=0), 1)
+        a = np.full((len(spots), M), -1, dtype=np.int64)
+        b = np.full((len(spots), M), -1, dtype=np.int64)
+        for r, (s, f) in enumerate(zip(spots, fibres)):
+            a[r, :len(self.nbrs[s])] = self.nbrs[s]
+            b[r, :len(self.ref_nbrs[f])] = self.ref_nbrs[f]
+        cap = o.stack_cap
+
+        def pair_cost(n_idx, g_idx):
+            c = self.colour_cost[n_idx, g_idx]  # inf off the epipolar candidates
+            return np.minimum(c, cap)
+
+        st_cost, support = stack_costs(a, b, pair_cost, cap=cap)
+        total = cc[rows, fibres] + st_cost
+        n_vec = 1 + np.maximum((a >= 0).sum(1), (b >= 0).sum(1))
+        # softmax share per spot over its candidates + none
+        conf = np.zeros(len(spots))
+        order = np.argsort(spots, kind="stable")
+        bounds = np.flatnonzero(np.diff(spots[order])) + 1
+        for grp in np.split(order, bounds):
+            t = total[grp]
+            none = o.none_cost * n_vec[grp].max()
+            m = min(t.min(), none)
+            w = np.exp(-0.5 * (t - m))
+            conf[grp] = w / (w.sum() + np.exp(-0.5 * (none - m)))
+        ok = (conf >= o.seed_min_confidence) & (support >= o.seed_min_support) \
+            & (cc[rows, fibres] <= o.max_colour_sigma**2)
+        # mutual best: the fibre's lowest-cost spot among all its candidate pairs
+        best_for_fibre = {}
+        for r in np.argsort(total):
+            best_for_fibre.setdefault(fibres[r], r)
+        added = 0
+        for r in np.flatnonzero(ok)[np.argsort(-conf[ok], kind="stable")]:
+            s, f = spots[r], fibres[r]
+            if best_for_fibre[f] != r or self.fibre[s] >= 0 or self.spot[f] >= 0:
+                continue
+            self.assign(s, f, float(conf[r]), 1)
+            added += 1
+            if o.max_seeds is not None and added >= o.max_seeds:
+                break
+        return added
+
+    # --- step 4 ---
+    def _global_similarity(self):
+        s = np.flatnonzero(self.fibre >= 0)
+        if len(s) < 2:
+            return None
+        return _fit_similarity(self.ref_uv[self.fibre[s]], self.uv[s])
+
+    def _support(self, s):
+        """Identified spots to register s against: its identified Delaunay neighbours when there are
+        at least 2 of them (one surface, most likely), else those plus the identified neighbours of
+        its neighbours; nearest first, at most 8. Returns (indices, number of first-ring ones)."""
+        first = [n for n in self.nbrs[s] if self.fibre[n] >= 0 and n != s]
+        ring = set(first)
+        if len(first) < 2:
+            for n in self.nbrs[s]:
+                for m in self.nbrs[n]:
+                    if m != s and self.fibre[m] >= 0:
+                        ring.add(m)
+        ring = np.array(sorted(ring), dtype=np.int64)
+        if ring.size:
+            d = np.linalg.norm(self.uv[ring] - self.uv[s], axis=1)
+            ring = ring[np.argsort(d, kind="stable")[:8]]
+        return ring, len(first)
+
+    def predict(self, s, cand, gsim=None):
+        """Predicted image positions (k, 2) of the candidate fibres ``cand`` for spot s from the
+        identified spots around it, and the prediction's sigma (spacings); (None, None) if none."""
+        ring, _ = self._support(s)
+        if ring.size == 0:
+            return None, None
+        ps = self.o.pos_sigma
+        if self.o.registration == "image":
+            src, dst = self.ref_uv[self.fibre[ring]], self.uv[ring]
+            T, sig = None, None
+            if len(ring) >= 3:
+                T, sig = _fit_affine(src, dst), ps[0]
+            if T is None and len(ring) >= 2:
+                T, sig = _fit_similarity(src, dst), ps[1]
+            if T is None:
+                if gsim is None:
+                    return None, None
+                A = gsim[:, :2]
+                T, sig = np.column_stack([A, dst[0] - A @ src[0]]), ps[2]
+            return _apply(T, self.ref_uv[cand]), sig
+        # "depth": inverse depth of the identified spots, a plane in (u, v) (a planar patch) or their median
+        w = 1.0 / self.depth[ring, self.fibre[ring]]
+        ok = np.isfinite(w)
+        ring, w = ring[ok], w[ok]
+        if ring.size == 0:
+            return None, None
+        w_pred, sig = float(np.median(w)), (ps[1] if len(ring) >= 2 else ps[2])
+        if len(ring) >= 3:
+            X = np.column_stack([self.uv[ring] - self.uv[s], np.ones(len(ring))])
+            sv = np.linalg.svd(X[:, :2] - X[:, :2].mean(axis=0), compute_uv=False)
+            if sv[1] >= 0.35 * sv[0] and sv[1] > 1e-9:
+                coef, *_ = np.linalg.lstsq(X, w, rcond=None)
+                rms_px = np.sqrt(np.mean((X @ coef - w) ** 2)) * self.px_per_inverse_depth
+                if rms_px <= 0.15 * self.spacing[s]:  # the neighbours lie on one planar patch
+                    w_pred, sig = float(coef[2]), ps[0]
+        if not w_pred > 0:
+            return None, None
+        pts = self.ref.calibration.ray_points_at_depth([1.0 / w_pred], cand)[:, 0, :]
+        return self.ref.calibration.project(pts), sig
+
+    def evaluate(self, s, gsim):
+        """(confidence, fibre, residual, colour cost) of the best candidate for spot s, or None."""
+        cand = np.flatnonzero(self.cand[s] & (self.spot < 0))
+        if self.banned:
+            cand = np.array([f for f in cand if (s, f) not in self.banned], dtype=np.int64)
+        if cand.size == 0:
+            return None
+        pred, psig = self.predict(s, cand, gsim)
+        if pred is None:
+            return None
+        r = np.linalg.norm(pred - self.uv[s], axis=1) / self.spacing[s]
+        r = np.where(np.isfinite(r), r, np.inf)
+        cost = (r / psig) ** 2 + self.colour_cost[s, cand]
+        none = 2 * self.o.none_cost
+        m = min(cost.min(), none)
+        w = np.exp(-0.5 * (cost - m))
+        share = w / (w.sum() + np.exp(-0.5 * (none - m)))
+        k = int(np.argmin(cost))
+        return float(share[k]), int(cand[k]), float(r[k]), float(self.colour_cost[s, cand[k]])
+
+    def propagate(self) -> int:
+        o = self.o
+        heap: list = []
+        version = np.zeros(self.N, dtype=np.int64)
+        gsim = self._global_similarity()
+
+        def push(s):
+            if self.fibre[s] >= 0:
+                return
+            if not any(self.fibre[n] >= 0 for n in self.nbrs[s]):
+                return
+            res = self.evaluate(s, gsim)
+            version[s] += 1
+            if res is None:
+                return
+            conf, f, r, ccost = res
+            heapq.heappush(heap, (-conf, int(s), int(version[s]), f, r, ccost))
+
+        for s in range(self.N):
+            push(s)
+        added = 0
+        while heap:
+            negc, s, ver, f, r, ccost = heapq.heappop(heap)
+            if ver != version[s] or self.fibre[s] >= 0:
+                continue
+            if self.spot[f] >= 0:  # taken meanwhile: re-evaluate
+                push(s)
+                continue
+            if -negc < o.prop_min_confidence or r > o.max_pos_residual or ccost > o.max_colour_sigma**2:
+                continue
+            self.assign(s, f, -negc, 2)
+            added += 1
+            if added % 16 == 0:
+                gsim = self._global_similarity()
+            for n in self.nbrs[s]:
+                push(n)
+                for m in self.nbrs[n]:
+                    if m != s:
+                        push(m)
+        return added
+
+    # --- step 5 ---
+    def loo_residuals(self):
+        """(N,) leave-one-out registration residual (spacings) of each identified spot: its distance
+        to its own fibre's position predicted from its identified neighbours without it (NaN: fewer
+        than 2 identified Delaunay neighbours)."""
+        res = np.full(self.N, np.nan)
+        gsim = self._global_similarity()
+        for s in np.flatnonzero(self.fibre >= 0):
+            ring, n_first = self._support(s)
+            if n_first < 2:
+                continue
+            pred, _ = self.predict(s, np.array([self.fibre[s]]), gsim)
+            if pred is None:
+                continue
+            res[s] = np.linalg.norm(pred[0] - self.uv[s]) / self.spacing[s]
+        return res
+
+    # --- step 4b ---
+    def resolve_splits(self, intensity) -> int:
+        """A beam cut by an occluding edge lights two surfaces: two spots with its colour on its
+        epipolar curve, one holding the beam's centre. The brighter piece holds most of the beam, so
+        an identified spot hands its fibre to an unidentified, brighter spot within
+        ``split_max_spacings`` for which that fibre is a candidate, the best colour match among its
+        candidates and within ``max_colour_sigma``."""
+        moved = 0
+        free = np.flatnonzero(self.fibre < 0)
+        if free.size == 0:
+            return 0
+        best_col = np.min(self.colour_cost[free], axis=1)
+        for s in np.flatnonzero(self.fibre >= 0):
+            f = self.fibre[s]
+            cc = self.colour_cost[free, f]
+            near = np.linalg.norm(self.uv[free] - self.uv[s], axis=1) <= self.o.split_max_spacings * self.spacing[s]
+            ok = np.isfinite(cc) & (cc <= self.o.max_colour_sigma**2) & (cc <= best_col) & near \
+                & (intensity[free] > intensity[s]) & (self.fibre[free] < 0)
+            if not ok.any():
+                continue
+            s2 = int(free[ok][np.argmax(intensity[free][ok])])
+            conf, stage = self.conf[s], self.stage[s]
+            self.unassign(s)
+            self.assign(s2, f, conf, stage)
+            moved += 1
+        return moved
+
+    def reject(self) -> list[int]:
+        removed = []
+        for s in np.flatnonzero(self.fibre >= 0):  # epipolar
+            if self.epi[s, self.fibre[s]] > self.o.epipolar_tol_px:
+                removed.append(int(s))
+                self.banned.add((int(s), int(self.fibre[s])))
+                self.unassign(s)
+        while True:
+            res = self.loo_residuals()
+            bad = np.flatnonzero(np.nan_to_num(res, nan=0.0) > self.o.reject_pos_residual)
+            if bad.size == 0:
+                break
+            s = int(bad[np.argmax(res[bad])])
+            removed.append(s)
+            self.banned.add((s, int(self.fibre[s])))
+            self.unassign(s)
+        return removed
+
+
+def identify(uv, colours, reference: ReferencePattern, *, colour_sigma=None, intensity=None,
+             options: IdentifyOptions | None = None, **overrides) -> Identification:
+    """Identify detected spots (steps 0-5 of the module docstring).
+
+    uv : (N, 2) centroids px (u, v). colours : (N, C) colour vectors (normalised here).
+    colour_sigma : (N,) angular uncertainty of each colour vector, radians (default 0); the
+    options' ``colour_floor_rad`` is added in quadrature. intensity : (N,) summed signal of each
+    spot, for the split-spot step (None: skipped). options / overrides : IdentifyOptions.
+    """
+    opts = options or IdentifyOptions()
+    if overrides:
+        opts = replace(opts, **overrides)
+    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+    col = np.asarray(colours, dtype=np.float64)
+    col = colour_vectors(col.reshape(len(uv), col.shape[-1] if col.ndim else 0))
+    if col.shape[1] != reference.n_channels:
+        raise ValueError(f"identify: colours have {col.shape[1]} channels, the reference {reference.n_channels}")
+    sig = np.zeros(len(uv)) if colour_sigma is None else np.asarray(colour_sigma, dtype=np.float64).reshape(len(uv))
+    sig = np.hypot(np.nan_to_num(sig, nan=0.0), opts.colour_floor_rad)
+    st = _State(uv, col, sig, reference, opts)
+    if st.N:
+        for _ in range(opts.max_rounds):
+            new = st.seeds()
+            if new == 0:
+                break
+            st.propagate()
+        if intensity is not None and opts.split_spots:
+            st.resolve_splits(np.asarray(intensity, dtype=np.float64).reshape(st.N))
+        removed = st.reject()
+        if removed:
+            st.propagate()
+            st.reject()
+    fid = np.where(st.fibre >= 0, reference.fibre_id[np.maximum(st.fibre, 0)], -1)
+    return Identification(fibre=st.fibre.copy(), fibre_id=fid, confidence=st.conf.copy(), stage=st.stage.copy(),
+                          neighbours=st.nbrs, reference_neighbours=st.ref_nbrs, epipolar_px=st.epi)
+
+
+def reject_epipolar(identification: Identification, uv, reference: ReferencePattern, *, tol_px: float = 4.0,
+                    z_range_mm=DEFAULT_Z_RANGE_MM) -> Identification:
+    """Step 5's calibration test alone: remove every spot-fibre pair whose spot lies farther than
+    ``tol_px`` from the fibre's epipolar curve (the projection of its ray over ``z_range_mm``)."""
+    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+    fibre = identification.fibre.copy()
+    ids = np.flatnonzero(fibre >= 0)
+    if ids.size:
+        d = reference.calibration.epipolar_distance(uv[ids], z_range_mm=z_range_mm)
+        bad = ids[d[np.arange(ids.size), fibre[ids]] > tol_px]
+        fibre[bad] = -1
+    keep = fibre >= 0
+    return replace(identification, fibre=fibre, fibre_id=np.where(keep, identification.fibre_id, -1),
+                   confidence=np.where(keep, identification.confidence, 0.0),
+                   stage=np.where(keep, identification.stage, 0).astype(np.int8))
+
+
+def reject_inconsistent(identification: Identification, uv, reference: ReferencePattern, *,
+                        options: IdentifyOptions | None = None) -> Identification:
+    """Step 5 in full on a given identification: the epipolar test, then the leave-one-out
+    registration test (worst first, repeated). Nothing is re-propagated."""
+    opts = options or IdentifyOptions()
+    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+    ident = reject_epipolar(identification, uv, reference, tol_px=opts.epipolar_tol_px, z_range_mm=opts.z_range_mm)
+    st = _State(uv, np.tile(reference.colour[:1], (len(uv), 1)), np.ones(len(uv)), reference, opts)
+    for s in np.flatnonzero(ident.fibre >= 0):
+        st.assign(s, ident.fibre[s], ident.confidence[s], ident.stage[s])
+    st.reject()
+    keep = st.fibre >= 0
+    return replace(ident, fibre=st.fibre.copy(), fibre_id=np.where(keep, ident.fibre_id, -1),
+                   confidence=np.where(keep, ident.confidence, 0.0),
+                   stage=np.where(keep, ident.stage, 0).astype(np.int8))
