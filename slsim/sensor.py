@@ -221,10 +221,9 @@ def expose(rate_e_per_s: np.ndarray, sensor: SensorConfig, exposure_s: float | n
     if not np.all(t > 0) or t.ndim > 1 or (t.ndim == 1 and (rate.ndim != 3 or len(t) != rate.shape[2])):
         raise ValueError(f"exposure_s: expected a number > 0 or one per channel, got {exposure_s}")
     prnu_map, dsnu_map = fixed_patterns(sensor, rate.shape[:2])
-    gain, dark = 1 + prnu_map, np.float32(sensor.dark_current_e_per_s) + dsnu_map  # (H, W)
+    gain, dark = 1 + prnu_map, np.float32(sensor.dark_current_e_per_s) + dsnu_map  # (H, W): 1, e-/s
     if rate.ndim == 3:
         gain, dark = gain[..., None], dark[..., None]
-    gain_t, dark_e = gain * t, dark * t                             # s and e-, (H, W[, C])
     out = np.empty(rate.shape, dtype=np.uint16)
     block_rows = max(1, BLOCK_ELEMENTS // (rate.size // rate.shape[0]))
     rows = [slice(r, r + block_rows) for r in range(0, rate.shape[0], block_rows)]
@@ -234,7 +233,7 @@ def expose(rate_e_per_s: np.ndarray, sensor: SensorConfig, exposure_s: float | n
     def run(worker: int) -> None:  # blocks worker, worker + workers, ...: balanced over the frame
         scratch = _Scratch()
         for r, stream in zip(rows[worker::workers], streams[worker::workers], strict=True):
-            _expose_block(rate[r], gain_t[r], dark_e[r], sensor, np.random.default_rng(stream), out[r], scratch)
+            _expose_block(rate[r], gain[r], dark[r], t, sensor, np.random.default_rng(stream), out[r], scratch)
 
     with ThreadPoolExecutor(max_workers=workers) as pool:
         list(pool.map(run, range(workers)))
@@ -255,12 +254,16 @@ class _Scratch:
         return a[:n].reshape(shape)
 
 
-def _expose_block(rate: np.ndarray, gain_t: np.ndarray, dark_e: np.ndarray, sensor: SensorConfig,
+def _expose_block(rate: np.ndarray, gain: np.ndarray, dark: np.ndarray, t: np.ndarray, sensor: SensorConfig,
                   rng: np.random.Generator, out: np.ndarray, scratch: _Scratch) -> None:
-    """One block of rows of ``expose``, float32, in place in ``scratch``; writes ``out`` (uint16 DN)."""
+    """One block of rows of ``expose``, float32, in place in ``scratch``; writes ``out`` (uint16 DN).
+
+    ``gain`` (1 + PRNU) and ``dark`` (e-/s) are per pixel, ``t`` (s) a scalar or one per channel.
+    """
     shape = rate.shape
-    mean = np.multiply(rate, gain_t, out=scratch("mean", shape))
-    mean += dark_e                                            # mean electrons
+    mean = np.multiply(rate, gain, out=scratch("mean", shape))
+    mean += dark
+    mean *= t                                                 # mean electrons
     poisson = np.less(mean, POISSON_MAX_MEAN_E, out=scratch("poisson", shape, np.bool_))
     z = _standard_normal(shape, rng, scratch)
     read = np.float32(sensor.read_noise_e)
