@@ -1,5 +1,6 @@
 # Two commands set up and run everything on a fresh machine (Python >= 3.11 with venv; no root):
-#   make demo   render the default scene (8-band, plane at 100 mm) into out/demo, with previews
+#   make demo   render the default scene (8-band, plane at 100 mm) into out/demo, with previews,
+#               and decode it (spot segmentation + identification) into out/demo-decoded
 #   make test   run the test suite
 # Everything is installed into a project-local virtual environment, .venv/.
 PYTHON ?= python3
@@ -17,12 +18,16 @@ $(STAMP): pyproject.toml
 
 demo: $(STAMP)
 	$(VENV)/bin/slsim render scenes/plane.toml --camera ms8 --spp 16 --seed 1 --out out/demo --force
+	$(VENV)/bin/slrecon decode out/demo --method ncut --out out/demo-decoded --force
 
 test: $(STAMP)
 	$(PY) -m pytest -q
 
 bench: $(STAMP)
 	$(PY) benchmarks/render_noise.py
+	$(PY) benchmarks/sensor_cost.py
+	$(PY) benchmarks/decode_cost.py
+	$(PY) benchmarks/decode_metrics.py
 
 clean:
 	rm -rf $(VENV) out
