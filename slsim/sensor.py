@@ -419,10 +419,13 @@ def auto_exposure(rate_e_per_s: np.ndarray, sensor: SensorConfig, *, target_frac
     rate = np.asarray(rate_e_per_s, dtype=np.float32)
     if per_channel and rate.ndim != 3:
         raise ValueError(f"per_channel: expected an (H, W, C) rate, got shape {rate.shape}")
-    x = np.ascontiguousarray(np.moveaxis(rate, 2, 0) if rate.ndim == 3 else rate[None])  # (C, H, W)
-    pairs = [p.reshape(len(x), -1).max(axis=1)
-             for p in (np.minimum(x[:, 1:], x[:, :-1]), np.minimum(x[:, :, 1:], x[:, :, :-1])) if p.size]
-    peak = (np.max(pairs, axis=0).astype(np.float64) if pairs else np.zeros(len(x))) + sensor.dark_current_e_per_s
+    x = rate if rate.ndim == 3 else rate[..., None]
+    n_channels = x.shape[2]
+    # per-channel maxima of the neighbour minima: reduce over rows first (a fast axis-0 reduction of
+    # a C-contiguous array), then over the W x C remainder
+    pairs = [p.reshape(p.shape[0], -1).max(axis=0).reshape(-1, n_channels).max(axis=0)
+             for p in (np.minimum(x[1:], x[:-1]), np.minimum(x[:, 1:], x[:, :-1])) if p.size]
+    peak = (np.max(pairs, axis=0).astype(np.float64) if pairs else np.zeros(n_channels)) + sensor.dark_current_e_per_s
     if not per_channel:
         peak = np.array([peak.max()])
     with np.errstate(divide="ignore"):
