@@ -288,7 +288,7 @@ def write_outputs(res: DecodeResult, out_dir, *, figure: bool = True) -> Path:
         if figure:
             plot_decode(res, tmp / "decode.png")
 
-    return write_dir_atomic(out_dir, writer)
+    return write_dir_atomic(out_dir, writer, overwrite=True)
 
 
 def _wavelength_rgb(wl_nm) -> np.ndarray:

@@ -18,15 +18,14 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
 from slrecon.geometry import Calibration, CalibrationError
+from slsim.frame import write_dir_atomic  # the one atomic directory writer (no Mitsuba)
 
 __all__ = ["FrameData", "FrameReadError", "read_frame", "calibration_from_meta", "write_dir_atomic",
            "write_file_atomic"]
@@ -123,30 +122,6 @@ def read_frame(path, *, prefer: str = "image_dn", with_truth: bool = True) -> Fr
                      "label": arrays["label"], "image": arrays["image"] if "image" in files else None}
     return FrameData(path=path, image=image, channel_scale=scale, channels=tuple(channels), source=key, meta=meta,
                      truth=truth)
-
-
-def write_dir_atomic(out_dir, writer: Callable[[Path], None], *, overwrite: bool = True) -> Path:
-    """Create ``out_dir`` atomically: ``writer(tmp)`` fills a temporary sibling, which is renamed into
-    place when complete (an existing ``out_dir`` is replaced when ``overwrite``)."""
-    out_dir = Path(out_dir)
-    if out_dir.exists() and not overwrite:
-        raise FileExistsError(f"{out_dir}: already exists")
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.partial-", dir=out_dir.parent))
-    try:
-        writer(tmp)
-        os.chmod(tmp, 0o755)
-        if out_dir.exists():
-            old = out_dir.with_name(f".{out_dir.name}.old-{os.getpid()}")
-            out_dir.rename(old)
-            tmp.rename(out_dir)
-            shutil.rmtree(old)
-        else:
-            tmp.rename(out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return out_dir
 
 
 def write_file_atomic(path, text: str) -> Path:

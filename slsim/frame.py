@@ -80,31 +80,17 @@ def _write_csv(path: Path, table: dict[str, np.ndarray]) -> None:
             writer.writerow([f"{v:.6f}" if isinstance(v, (float, np.floating)) else v for v in row])
 
 
-def save_frame(frame: Frame, out_dir: str | Path, *, overwrite: bool = False,
-               extra_files: dict[str, Callable[[Path], None]] | None = None) -> Path:
-    """Write ``frame`` to ``out_dir`` atomically: all files go to a temporary sibling directory that
-    is renamed into place only when complete, so a failure never leaves a partial frame.
-
-    ``extra_files``: name -> writer(path) for additional files (previews, meshes).
-    """
+def write_dir_atomic(out_dir: str | Path, writer: Callable[[Path], None], *, overwrite: bool = False) -> Path:
+    """Create ``out_dir`` atomically: ``writer(tmp)`` fills a temporary sibling directory, which is
+    renamed into place only when complete, so a failure never leaves a partial directory (and an
+    existing ``out_dir``, replaced only when ``overwrite``, survives a failed write intact)."""
     out_dir = Path(out_dir)
     if out_dir.exists() and not overwrite:
         raise FileExistsError(f"{out_dir}: already exists (use overwrite / --force to replace it)")
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.partial-", dir=out_dir.parent))
     try:
-        arrays = {"image": frame.image, "depth_mm": frame.depth_mm, "normal": frame.normal,
-                  "label": frame.label}
-        arrays.update({f"spot_{k}": np.asarray(v) for k, v in frame.spots.items()})
-        arrays.update({name: getattr(frame, name) for name in OPTIONAL_ARRAYS if getattr(frame, name) is not None})
-        np.savez_compressed(tmp / "arrays.npz", **arrays)
-        meta = {"format": FRAME_FORMAT, "format_version": FRAME_VERSION, "channels": list(frame.channels),
-                "image_units": frame.image_units, "image_shape": list(frame.image.shape),
-                "spot_columns": list(frame.spots), "calibration": frame.calibration, "record": frame.record}
-        (tmp / "frame.json").write_text(json.dumps(meta, indent=1))
-        _write_csv(tmp / "spots.csv", frame.spots)
-        for name, writer in (extra_files or {}).items():
-            writer(tmp / name)
+        writer(tmp)
         os.chmod(tmp, 0o755)
         if out_dir.exists():
             old = out_dir.with_name(f".{out_dir.name}.old-{os.getpid()}")
@@ -117,6 +103,29 @@ def save_frame(frame: Frame, out_dir: str | Path, *, overwrite: bool = False,
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return out_dir
+
+
+def save_frame(frame: Frame, out_dir: str | Path, *, overwrite: bool = False,
+               extra_files: dict[str, Callable[[Path], None]] | None = None) -> Path:
+    """Write ``frame`` to ``out_dir`` atomically (``write_dir_atomic``).
+
+    ``extra_files``: name -> writer(path) for additional files (previews, meshes).
+    """
+    def write(tmp: Path) -> None:
+        arrays = {"image": frame.image, "depth_mm": frame.depth_mm, "normal": frame.normal,
+                  "label": frame.label}
+        arrays.update({f"spot_{k}": np.asarray(v) for k, v in frame.spots.items()})
+        arrays.update({name: getattr(frame, name) for name in OPTIONAL_ARRAYS if getattr(frame, name) is not None})
+        np.savez_compressed(tmp / "arrays.npz", **arrays)
+        meta = {"format": FRAME_FORMAT, "format_version": FRAME_VERSION, "channels": list(frame.channels),
+                "image_units": frame.image_units, "image_shape": list(frame.image.shape),
+                "spot_columns": list(frame.spots), "calibration": frame.calibration, "record": frame.record}
+        (tmp / "frame.json").write_text(json.dumps(meta, indent=1))
+        _write_csv(tmp / "spots.csv", frame.spots)
+        for name, writer in (extra_files or {}).items():
+            writer(tmp / name)
+
+    return write_dir_atomic(out_dir, write, overwrite=overwrite)
 
 
 def load_frame(path: str | Path) -> Frame:

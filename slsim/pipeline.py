@@ -11,7 +11,6 @@ import tempfile
 from dataclasses import asdict, replace
 from importlib import metadata
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -22,12 +21,11 @@ from slsim.filters import FilterSet, load_filter_set
 from slsim.frame import ELECTRON_UNITS, RADIANCE_UNITS, Frame, save_frame
 from slsim.projector import Projector, ProjectorConfig
 from slsim.sensor import SensorConfig
-from slsim.settings import CaptureSettings, RenderSettings
+from slsim.settings import CaptureSettings, Progress, RenderSettings
 from slsim.scene import Scene, scene_from_dict
 from slsim.truth import pixel_truth, spot_truth, true_calibration
 
 RECORD_VERSION = 1
-Progress = Callable[[float, str], None]
 
 
 def _versions() -> dict[str, str]:

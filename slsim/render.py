@@ -21,7 +21,6 @@ in W / (mm^2 sr), channels in filter-set (band) order.
 """
 from __future__ import annotations
 
-from typing import Callable
 
 import drjit as dr
 import mitsuba as mi
@@ -33,12 +32,11 @@ from slsim.filters import FilterSet
 from slsim.grid import WAVELENGTH_GRID_NM, WAVELENGTH_MIN_NM, WAVELENGTH_STEP_NM
 from slsim.projector import N_RINGS, Projector
 from slsim.scene import Rig, Scene
-from slsim.settings import RenderSettings
+from slsim.settings import Progress, RenderSettings
 
 _N_BINS = WAVELENGTH_GRID_NM.size - 1
 _DEFENSIVE_ROW = 127  # row of the defensive distribution in the sampling tables
 _SQRT3_2 = float(np.sqrt(3) / 2)
-Progress = Callable[[float, str], None]
 
 
 # ------------------------------------------------------------------------------------------------

@@ -2,12 +2,15 @@
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import Callable
 
 from slsim.config import ConfigError
 
 SPECTRAL_ESTIMATORS = ("fibre", "film")
 EMITTER_MODELS = ("projector", "spots")
 CAPTURE_MODES = ("auto", "snapshot", "sequential")
+#: progress callback: (fraction done 0..1, message)
+Progress = Callable[[float, str], None]
 
 
 @dataclass(frozen=True)
