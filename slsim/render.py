@@ -28,11 +28,14 @@ import numpy as np
 
 from slsim.camera import UNDISTORT_ITERATIONS, CameraConfig
 from slsim.config import ConfigError
+from slsim.diffusion import beam_profiles
 from slsim.filters import FilterSet
-from slsim.grid import WAVELENGTH_GRID_NM, WAVELENGTH_MIN_NM, WAVELENGTH_STEP_NM
+from slsim.grid import WAVELENGTH_GRID_NM, WAVELENGTH_MAX_NM, WAVELENGTH_MIN_NM, WAVELENGTH_STEP_NM
 from slsim.projector import N_RINGS, Projector
 from slsim.scene import Rig, Scene
 from slsim.settings import Progress, RenderSettings
+from slsim.spectra import load_white_light
+from slsim.tissue import Material, TissueOptics
 
 _N_BINS = WAVELENGTH_GRID_NM.size - 1
 _DEFENSIVE_ROW = 127  # row of the defensive distribution in the sampling tables
@@ -69,12 +72,12 @@ class BeamLattice:
         self.powered = mi.Int32(powered.astype(np.int32))
         self.spectra = mi.Float(projector.fibre_spectra_w_per_nm.astype(np.float32).ravel())
 
-    def nearest_beam(self, direction: mi.Vector3f, active: mi.Bool):
-        """World direction from the projector centre (any length) -> (fibre id, rho^2, inside a beam).
+    def nearest_beam(self, direction: mi.Vector3f, active: mi.Bool, within_support: bool = True):
+        """World direction from the projector centre (any length) -> (fibre id, rho^2, valid).
 
         The nearest point of the hexagonal tangent-plane lattice by cube rounding of axial
-        coordinates; rho is the offset from that beam's axis over the support radius. Broken
-        (zero-power) fibres count as outside.
+        coordinates; rho is the offset from that beam's axis over the support radius. valid: a
+        powered fibre is nearest and, with ``within_support``, the direction lies inside its beam.
         """
         lx, ly, lz = (dr.dot(direction, a) for a in self.axes)
         active = active & (lz > 1e-6 * dr.norm(direction))
@@ -97,7 +100,7 @@ class BeamLattice:
         ox = tx - self.pitch * (q + 0.5 * r)
         oy = ty - self.pitch * _SQRT3_2 * r
         rho2 = (ox * ox + oy * oy) * self.inv_support2
-        return fibre, rho2, active & (rho2 < 1.0)
+        return fibre, rho2, (active & (rho2 < 1.0)) if within_support else active
 
     def intensity(self, direction: mi.Vector3f, wavelengths: mi.Spectrum, active: mi.Bool) -> mi.Spectrum:
         """I(d, lambda) in W/(sr nm) for unit world directions leaving the projector centre.
@@ -153,12 +156,73 @@ def register_plugins() -> None:
 
 
 # ------------------------------------------------------------------------------------------------
-# Scene assembly
+# Scene assembly: materials, media, lights
 # ------------------------------------------------------------------------------------------------
-def _mitsuba_mesh(name: str, mesh, albedo: float, smooth: bool) -> mi.Mesh:
+#: Media and albedo spectra are tabulated on this grid; it covers the film's whole range (volpath
+#: returns NaN for a wavelength outside a medium's spectrum).
+_MATERIAL_GRID_NM = np.arange(WAVELENGTH_MIN_NM, WAVELENGTH_MAX_NM + 1e-9, 5.0)
+#: Media: path length cap chosen so that the largest single-scattering albedo a gives a^depth < this.
+_VOLUMETRIC_TRUNCATION = 1e-3
+#: The endoscope's white light: a point source beside the lens (camera frame, mm).
+WHITE_LIGHT_POSITION_MM = (0.0, -3.0, 0.0)
+
+
+def _irregular(values: np.ndarray) -> dict:
+    return {"type": "irregular", "wavelengths": ",".join(f"{w:g}" for w in _MATERIAL_GRID_NM),
+            "values": ",".join(f"{v:.7g}" for v in values)}
+
+
+def _specular_lobe(tissue: TissueOptics, weight: float = 1.0) -> dict:
+    """The wet surface's GGX reflection, scaled by ``weight`` (a mirror-white conductor lobe)."""
+    return {"type": "roughconductor", "material": "none", "distribution": "ggx", "alpha": tissue.roughness,
+            "specular_reflectance": {"type": "uniform", "value": weight}}
+
+
+def material_dicts(material: Material) -> tuple[dict, dict | None]:
+    """Mitsuba BSDF dict and interior medium dict (or None) of a material.
+
+    grey: two-sided Lambertian. Tissue, ``none``: F0 specular + (1 - F0) Lambertian with
+    ``lambertian_albedo``; ``diffusion``: the F0 specular lobe only (the estimator adds the
+    subsurface light); ``volumetric``: an index-matched (null) boundary blended with the F0 specular
+    lobe, and a homogeneous medium (mu_t in mm^-1, single-scattering albedo, HG phase) inside.
+    """
+    if material.tissue is None:
+        return {"type": "twosided", "bsdf": {"type": "diffuse", "reflectance": {"type": "uniform",
+                                                                                "value": material.albedo}}}, None
+    tissue = material.tissue
+    f0 = tissue.specular_reflectance
+    if material.subsurface == "none":
+        diffuse = {"type": "diffuse", "reflectance": _irregular(tissue.lambertian_albedo(_MATERIAL_GRID_NM))}
+        return {"type": "twosided", "bsdf": {"type": "blendbsdf", "weight": f0, "bsdf_0": diffuse,
+                                             "bsdf_1": _specular_lobe(tissue)}}, None
+    if material.subsurface == "diffusion":
+        return {"type": "twosided", "bsdf": _specular_lobe(tissue, f0)}, None
+    mu_a, mu_s = tissue.absorption_per_mm(_MATERIAL_GRID_NM), tissue.scattering_per_mm(_MATERIAL_GRID_NM)
+    medium = {"type": "homogeneous", "sigma_t": _irregular(mu_a + mu_s), "albedo": _irregular(mu_s / (mu_a + mu_s)),
+              "phase": {"type": "hg", "g": tissue.anisotropy}}
+    return {"type": "blendbsdf", "weight": f0, "bsdf_0": {"type": "null"}, "bsdf_1": _specular_lobe(tissue)}, medium
+
+
+def volumetric_max_depth(scene: Scene, settings: RenderSettings) -> int:
+    """Path vertex cap for media: ``settings.volumetric_max_depth`` or the depth at which the most
+    scattering medium's albedo^depth falls below _VOLUMETRIC_TRUNCATION (no Russian roulette: Mitsuba's
+    volpath roulette biased a thick slab's reflectance low by ~5 % at albedo 0.99, g = 0.9)."""
+    if settings.volumetric_max_depth is not None:
+        return settings.volumetric_max_depth
+    albedos = [s.material.tissue.scattering_per_mm(_MATERIAL_GRID_NM)
+               / (s.material.tissue.scattering_per_mm(_MATERIAL_GRID_NM)
+                  + s.material.tissue.absorption_per_mm(_MATERIAL_GRID_NM))
+               for s in scene.shapes if s.material.needs_medium]
+    a_max = float(np.max(albedos))
+    return int(np.clip(np.ceil(np.log(_VOLUMETRIC_TRUNCATION) / np.log(a_max)), 64, 200_000))
+
+
+def _mitsuba_mesh(name: str, mesh, material: Material, smooth: bool) -> mi.Mesh:
+    bsdf, medium = material_dicts(material)
     props = mi.Properties()
-    props["bsdf"] = mi.load_dict({"type": "twosided", "bsdf": {
-        "type": "diffuse", "reflectance": {"type": "uniform", "value": albedo}}})
+    props["bsdf"] = mi.load_dict(bsdf)
+    if medium is not None:
+        props["interior"] = mi.load_dict(medium)
     m = mi.Mesh(name, len(mesh.vertices), len(mesh.faces), props=props, has_vertex_normals=smooth)
     params = mi.traverse(m)
     params["vertex_positions"] = mi.Float(np.asarray(mesh.vertices, dtype=np.float32).ravel())
@@ -167,6 +231,14 @@ def _mitsuba_mesh(name: str, mesh, albedo: float, smooth: bool) -> mi.Mesh:
         params["vertex_normals"] = mi.Float(np.asarray(mesh.vertex_normals, dtype=np.float32).ravel())
     params.update()
     return m
+
+
+def white_light(settings: RenderSettings) -> dict:
+    """The endoscope light: an isotropic point source, I(lambda) = P s(lambda) / (4 pi int s), W/(sr nm)."""
+    sd = load_white_light()
+    density = np.interp(_MATERIAL_GRID_NM, sd.wavelengths, sd.values)
+    density = density / np.trapezoid(density, _MATERIAL_GRID_NM) * settings.white_light_power_w / (4 * np.pi)
+    return {"type": "point", "position": list(WHITE_LIGHT_POSITION_MM), "intensity": _irregular(density)}
 
 
 def _spot_emitters(projector: Projector, rig: Rig) -> dict:
@@ -193,20 +265,115 @@ def _spot_emitters(projector: Projector, rig: Rig) -> dict:
 
 def build_scene(scene: Scene, projector: Projector, settings: RenderSettings,
                 sensor: dict | None = None) -> tuple[mi.Scene, list]:
-    """The Mitsuba scene: meshes, the probe, the path integrator. Returns (scene, objects to keep alive)."""
+    """The Mitsuba scene: meshes, lights, integrator (path; volpath with media). Returns (scene, keep-alive)."""
     keep_alive = []
-    d = {"type": "scene", "integrator": {"type": "path", "max_depth": settings.max_depth}}
-    for i, shape in enumerate(scene.shapes):
-        d[f"shape{i:02d}"] = _mitsuba_mesh(shape.name, shape.mesh, shape.albedo, shape.smooth)
-    if settings.emitter == "projector":
-        emitter = ProjectorEmitter(mi.Properties(), projector, scene.rig)
-        keep_alive.append(emitter)
-        d["projector"] = emitter
+    if any(s.material.needs_medium for s in scene.shapes):
+        depth = volumetric_max_depth(scene, settings)
+        integrator = {"type": "volpath", "max_depth": depth, "rr_depth": depth}
     else:
-        d.update(_spot_emitters(projector, scene.rig))
+        integrator = {"type": "path", "max_depth": settings.max_depth}
+    d = {"type": "scene", "integrator": integrator}
+    for i, shape in enumerate(scene.shapes):  # keys name the shapes: DiffusionTerm reads them back
+        d[f"shape{i:02d}"] = _mitsuba_mesh(shape.name, shape.mesh, shape.material, shape.smooth)
+    if settings.illumination != "white":
+        if settings.emitter == "projector":
+            emitter = ProjectorEmitter(mi.Properties(), projector, scene.rig)
+            keep_alive.append(emitter)
+            d["projector"] = emitter
+        else:
+            d.update(_spot_emitters(projector, scene.rig))
+    if settings.illumination != "sl":
+        d["white_light"] = white_light(settings)
     if sensor is not None:
         d["sensor"] = sensor
     return mi.load_dict(d), keep_alive
+
+
+# ------------------------------------------------------------------------------------------------
+# The diffusion mode: each beam's footprint spread by the tissue's radial profile
+# ------------------------------------------------------------------------------------------------
+class DiffusionTerm:
+    """Subsurface radiance of diffusion-mode tissue at camera-ray hits, summed over the beams.
+
+    Beam j enters its tissue at p_j (its axis' first hit, on a diffusion-mode shape) with power
+    spectrum S_j. Each fibre is narrow-band (0.5-5 nm), so its spread is evaluated at its centre
+    wavelength l_j: radiance at a point x of the same shape (Lambertian exit, W/(mm^2 sr)) in
+    channel c is  L_c(x) = sum_j  R_tot(l_j) P_j(|x - p_j|) Phi_jc / pi,  with Phi_jc =
+    int S_j F_c dl (W), R_tot = (1 - F0)^2 R_d / (1 - F0 R_d) the total diffuse reflectance through
+    the specular boundary (slsim.tissue) and P_j the unit-integral radial profile convolved with the
+    beam's footprint (slsim.diffusion). Distances are Euclidean (as in dipole BSSRDF rendering);
+    light entering one shape leaves only that shape; a footprint cut by an edge or a shadow is
+    treated as whole; diffuse light does not light other surfaces (MODELLED ASSUMPTIONS).
+    """
+
+    def __init__(self, mscene: mi.Scene, scene: Scene, projector: Projector, filter_set: FilterSet):
+        R = scene.rig.rotation
+        directions = projector.beam_direction @ R.T
+        origin = scene.rig.centre_mm
+        rays = mi.Ray3f(mi.Point3f(*(np.full(len(directions), float(v), np.float32) for v in origin)),
+                        mi.Vector3f(*(directions[:, k].astype(np.float32) for k in range(3))))
+        si = mscene.ray_intersect(rays)
+        meshes = {int(m.id()[5:]): m for m in mscene.shapes()}  # build_scene's keys are "shapeNN"
+        shape_index = np.full(len(directions), -1)
+        for i, m in meshes.items():
+            shape_index[np.asarray(si.is_valid() & (si.shape == mi.ShapePtr(m)), dtype=bool)] = i
+        distance = np.asarray(si.t, dtype=np.float64)
+        cos_incidence = np.abs(np.einsum("kb,bk->b", np.asarray(si.n, dtype=np.float64), directions))
+        tissue_of = [s.material.tissue if s.material.tissue is not None and s.material.subsurface == "diffusion"
+                     else None for s in scene.shapes]
+        use = np.array([i >= 0 and tissue_of[i] is not None and projector.fibre_power_w[j] > 0
+                        for j, i in enumerate(shape_index)], dtype=bool)
+        beams = np.flatnonzero(use)
+        wl = projector.centre_wavelength_nm[beams]
+        albedo, mu_t, g, r_tot = (np.empty(len(beams)) for _ in range(4))
+        for k, j in enumerate(beams):
+            t = tissue_of[shape_index[j]]
+            mu_a, mu_s = t.absorption_per_mm(wl[k]), t.scattering_per_mm(wl[k])
+            albedo[k], mu_t[k], g[k] = mu_s / (mu_s + mu_a), mu_s + mu_a, t.anisotropy
+            r_d, f0 = t.total_diffuse_reflectance(wl[k]), t.specular_reflectance
+            r_tot[k] = (1.0 - f0) ** 2 * r_d / (1.0 - f0 * r_d)
+        footprint = (projector.support_radius * distance[beams]
+                     / np.sqrt(np.maximum(cos_incidence[beams], 0.05)))  # area-preserving disc radius
+        r_max, table = beam_profiles(albedo=albedo, anisotropy=g, extinction_per_mm=mu_t,
+                                     footprint_radius_mm=footprint)
+        band = np.trapezoid(projector.fibre_spectra_w_per_nm[beams][:, None, :] * filter_set.transmission[None],
+                            WAVELENGTH_GRID_NM, axis=-1)  # (B, C) W per channel
+        weight = r_tot[:, None] * band / np.pi
+        hits = np.asarray(si.p, dtype=np.float64).T[beams] if len(beams) else np.zeros((0, 3))
+        self.n_beams, self.n_channels, self.n_samples = len(beams), filter_set.n_channels, table.shape[1]
+        self.entry = [mi.Float(hits[:, k].astype(np.float32)) for k in range(3)]
+        self.beam_shape = mi.Int32(shape_index[beams].astype(np.int32))
+        self.inv_step = mi.Float(((table.shape[1] - 1) / r_max).astype(np.float32))
+        self.table = mi.Float(table.astype(np.float32).ravel())
+        self.weight = mi.Float(weight.astype(np.float32).ravel())
+        self.shapes = [(mi.ShapePtr(m), i) for i, m in meshes.items() if tissue_of[i] is not None]
+
+    def radiance(self, si: mi.SurfaceInteraction3f) -> list[mi.Float]:
+        """Per-channel subsurface radiance (W/(mm^2 sr)) at the hits ``si`` (0 off diffusion tissue)."""
+        lane_shape = mi.Int32(-1)
+        for ptr, index in self.shapes:
+            lane_shape = dr.select(si.is_valid() & (si.shape == ptr), index, lane_shape)
+        n, C, S = self.n_beams, self.n_channels, self.n_samples
+
+        def cond(j, *acc):
+            return j < n
+
+        def body(j, *acc):
+            same = (dr.gather(mi.Int32, self.beam_shape, j) == lane_shape) & (lane_shape >= 0)
+            d = dr.norm(si.p - mi.Point3f(*(dr.gather(mi.Float, e, j) for e in self.entry)))
+            x = d * dr.gather(mi.Float, self.inv_step, j)
+            k = mi.UInt32(dr.clip(dr.floor(x), 0, S - 2))
+            inside = same & (x < S - 1)
+            base = j * S + k
+            lo = dr.gather(mi.Float, self.table, base, inside)
+            hi = dr.gather(mi.Float, self.table, base + 1, inside)
+            profile = dr.select(inside, dr.fma(x - mi.Float(k), hi - lo, lo), 0.0)
+            return (j + 1, *(a + profile * dr.gather(mi.Float, self.weight, j * C + c, inside)
+                             for c, a in enumerate(acc)))
+
+        state = dr.while_loop((dr.zeros(mi.UInt32, dr.width(si.p)), *(dr.zeros(mi.Float, dr.width(si.p))
+                                                                      for _ in range(C))), cond, body)
+        return list(state[1:])
 
 
 # ------------------------------------------------------------------------------------------------
@@ -268,9 +435,14 @@ class _FibreEstimator:
     is known, so L F_c / p is unbiased for every pixel and channel.
     """
 
-    def __init__(self, mscene, camera, filter_set, projector, rig, settings):
+    def __init__(self, mscene, camera, filter_set, projector, scene, settings):
         self.mscene, self.camera, self.settings = mscene, camera, settings
-        self.beams = BeamLattice(projector, rig)
+        self.beams = BeamLattice(projector, scene.rig)
+        self.sl_on = settings.illumination != "white"
+        self.has_media = any(s.material.needs_medium for s in scene.shapes)
+        self.diffusion = (DiffusionTerm(mscene, scene, projector, filter_set)
+                          if self.sl_on and any(s.material.tissue is not None and s.material.subsurface == "diffusion"
+                                                for s in scene.shapes) else None)
         mass, cdf = sampling_tables(projector, filter_set)
         self.mass = mi.Float(mass.astype(np.float32).ravel())
         self.cdf = mi.Float(cdf.astype(np.float32).ravel())
@@ -322,7 +494,11 @@ class _FibreEstimator:
         _, direction = self._camera_rays(rows, sampler)
         origin = mi.Point3f(0.0, 0.0, 0.0)
         si = self.mscene.ray_intersect(mi.Ray3f(origin, direction))
-        fibre, _, lit = self.beams.nearest_beam(mi.Vector3f(si.p - self.beams.centre), si.is_valid())
+        # the fibre whose beam lights the primary hit; inside a medium's shape light also arrives from
+        # beside the beam, so there the nearest beam counts (its neighbours are left to the defensive part)
+        fibre, rho2, lit = self.beams.nearest_beam(mi.Vector3f(si.p - self.beams.centre),
+                                                   si.is_valid() & self.sl_on, within_support=False)
+        lit &= (rho2 < 1.0) | (si.is_medium_transition() if self.has_media else False)
         # deterministic mixture (Veach's balance heuristic with fixed counts): of the 4 wavelengths,
         # n_fibre come from the lighting fibre's spectrum and the rest from the defensive density;
         # every sample is weighted by the mixture pdf, so the in-band count does not fluctuate
@@ -337,17 +513,29 @@ class _FibreEstimator:
             u = dr.select(from_fibre, (u_fibre + i) / n_fibre if n_fibre else u_fibre,
                           (u_defensive + dr.select(lit, i - n_fibre, i)) / dr.select(lit, 4 - n_fibre, 4))
             u = dr.select(u >= 1.0, u - 1.0, u)
+            if self.has_media:
+                # one wavelength per path (one-sample mixture): volpath weights the other wavelengths of
+                # a chromatic medium by ratios of free-flight pdfs, whose products over the hundreds of
+                # collisions in tissue are so heavy-tailed that a finite sample reads far too low
+                from_fibre = lit & (u_defensive < share)
+                u = u_fibre
             lam = self._sample_row(dr.select(from_fibre, r_fibre, mi.UInt32(_DEFENSIVE_ROW)),
                                    dr.clip(u, 0.0, 0.99999994))
             pdf = share * self._row_pdf(r_fibre, lam) + (1.0 - share) * self._row_pdf(mi.UInt32(_DEFENSIVE_ROW), lam)
             wavelengths.append(lam)
             pdfs.append(pdf)
+            if self.has_media:
+                wavelengths, pdfs = wavelengths * 4, pdfs * 4
+                break
         ray = mi.RayDifferential3f(mi.Ray3f(origin, direction, 0.0, mi.Spectrum(*wavelengths)))
         L, _, _ = self.integrator.sample(self.mscene, sampler, ray, None, True)
         weights = [dr.select(pdfs[i] > 0, L[i] / pdfs[i], 0.0) for i in range(4)]
+        # the subsurface light of diffusion-mode tissue is deterministic given the hit: it enters each
+        # channel's total 4 times because totals are averaged over the 4 wavelengths below
+        subsurface = self.diffusion.radiance(si) if self.diffusion is not None else None
         totals = []
         for c in range(self.n_channels):
-            total = mi.Float(0.0)
+            total = mi.Float(0.0) if subsurface is None else 4.0 * subsurface[c]
             for i in range(4):
                 total += weights[i] * _lerp_table(self.filters, mi.UInt32(c), wavelengths[i], True)
             totals.append(total)
@@ -393,7 +581,7 @@ def render_image(scene: Scene, camera: CameraConfig, filter_set: FilterSet, proj
         raise ConfigError(f"render.spectral_sampling: 'fibre' needs a JIT variant (llvm/cuda), got "
                           f"{mi.variant()!r}; install karellen-llvm-core or use spectral_sampling='film'")
     mscene, keep = build_scene(scene, projector, settings)
-    estimator = _FibreEstimator(mscene, camera, filter_set, projector, scene.rig, settings)
+    estimator = _FibreEstimator(mscene, camera, filter_set, projector, scene, settings)
     H, W = camera.height_px, camera.width_px
     rows_per_pass = max(1, min(H, settings.max_lanes_per_pass // (W * settings.spp)))
     blocks = [slice(r, min(H, r + rows_per_pass)) for r in range(0, H, rows_per_pass)]
@@ -405,3 +593,89 @@ def render_image(scene: Scene, camera: CameraConfig, filter_set: FilterSet, proj
     del keep
     return image
 
+
+
+# ------------------------------------------------------------------------------------------------
+# Validation: a thick slab's total diffuse reflectance (compared with adding-doubling by the tests)
+# ------------------------------------------------------------------------------------------------
+def thick_slab_reflectance(tissue: TissueOptics, wavelength_nm: float, *, samples: int = 1 << 16,
+                           boundary: str = "matched", seed: int = 0) -> float:
+    """Total reflectance of a thick slab of ``tissue`` in ``volumetric`` mode, collimated normal incidence.
+
+    A directional light of unit irradiance falls on a 10 m wide, 1 m thick box holding the
+    tissue's medium; an irradiance meter facing the slab (transparent to the light) measures the
+    exitance in a +-0.05 nm band around ``wavelength_nm`` (monochromatic paths, see
+    _FibreEstimator), divided by that of a white Lambertian slab.
+    boundary "matched": a pure index-matched (null) boundary, the case adding-doubling with n = 1
+    computes; "material": the volumetric material's own boundary (with its F0 specular term).
+    """
+    if boundary not in ("matched", "material"):
+        raise ValueError(f"boundary: expected 'matched' or 'material', got {boundary!r}")
+
+    def meter_reading(bsdf: dict, medium: dict | None, depth: int) -> float:
+        band = f"{wavelength_nm - 0.05:g},{wavelength_nm:g},{wavelength_nm + 0.05:g}"
+        slab = {"type": "cube", "bsdf": bsdf,
+                "to_world": mi.ScalarTransform4f().translate([0, 0, -500]).scale([5000, 5000, 500])}
+        if medium is not None:
+            slab["interior"] = medium
+        scene = mi.load_dict({
+            "type": "scene", "integrator": {"type": "volpath", "max_depth": depth, "rr_depth": depth},
+            "light": {"type": "directional", "direction": [0, 0, -1], "irradiance": 1.0},
+            "slab": slab,
+            "meter": {"type": "rectangle", "bsdf": {"type": "null"},
+                      "to_world": mi.ScalarTransform4f().translate([0, 0, 1]).scale([10, 10, 1]).rotate([1, 0, 0], 180),
+                      "sensor": {"type": "irradiancemeter",
+                                 "film": {"type": "specfilm", "width": 1, "height": 1, "rfilter": {"type": "box"},
+                                          "c0": {"type": "irregular", "wavelengths": band, "values": "1,1,1"}},
+                                 "sampler": {"type": "independent", "sample_count": 1}}}})
+        return float(np.asarray(mi.render(scene, spp=samples, seed=seed)).ravel()[0])
+
+    material = Material(tissue=tissue, subsurface="volumetric")
+    bsdf, medium = material_dicts(material)
+    if boundary == "matched":
+        bsdf = {"type": "null"}
+    mu_a, mu_s = tissue.absorption_per_mm(wavelength_nm), tissue.scattering_per_mm(wavelength_nm)
+    depth = int(np.clip(np.ceil(np.log(_VOLUMETRIC_TRUNCATION) / np.log(mu_s / (mu_a + mu_s))), 64, 200_000))
+    white = meter_reading({"type": "diffuse", "reflectance": {"type": "uniform", "value": 1.0}}, None, 4)
+    return meter_reading(bsdf, medium, depth) / white
+
+
+def spot_energy_fraction(tissue: TissueOptics, wavelength_nm: float, radius_mm: float, *, samples: int = 1 << 13,
+                         seed: int = 0) -> float:
+    """Fraction of a normally incident pencil beam's power that leaves a thick slab of ``tissue`` within
+    ``radius_mm`` of the entry point, ``volumetric`` mode, index-matched boundary.
+
+    Measured the reciprocal way, which a point-like beam cannot be (a camera path must find the
+    beam's 0.1 mm footprint by chance): by reciprocity, the radiance leaving the entry point along the
+    normal, under a Lambertian emitter of unit radiance covering the disc of ``radius_mm`` (laid
+    1 um above the surface), equals that fraction. A radiance meter just inside the surface looks
+    down the normal; next-event estimation to the area light does the rest.
+    """
+    mu_a, mu_s = tissue.absorption_per_mm(wavelength_nm), tissue.scattering_per_mm(wavelength_nm)
+    depth = int(np.clip(np.ceil(np.log(_VOLUMETRIC_TRUNCATION) / np.log(mu_s / (mu_a + mu_s))), 64, 200_000))
+    _, medium = material_dicts(Material(tissue=tissue, subsurface="volumetric"))
+    band = f"{wavelength_nm - 0.05:g},{wavelength_nm:g},{wavelength_nm + 0.05:g}"
+    scene = mi.load_dict({
+        "type": "scene", "integrator": {"type": "volpath", "max_depth": depth, "rr_depth": depth},
+        "tissue": medium,
+        "slab": {"type": "cube", "bsdf": {"type": "null"}, "interior": {"type": "ref", "id": "tissue"},
+                 "to_world": mi.ScalarTransform4f().translate([0, 0, -500]).scale([5000, 5000, 500])},
+        "light": {"type": "disk", "emitter": {"type": "area", "radiance": 1.0},
+                  "to_world": mi.ScalarTransform4f().translate([0, 0, 1e-3]).scale([radius_mm, radius_mm, 1])
+                  .rotate([1, 0, 0], 180)},
+        "meter": {"type": "radiancemeter", "origin": [0, 0, -1e-4], "direction": [0, 0, -1],
+                  "medium": {"type": "ref", "id": "tissue"},
+                  "film": {"type": "specfilm", "width": 1, "height": 1, "rfilter": {"type": "box"},
+                           "c0": {"type": "irregular", "wavelengths": band, "values": "1,1,1"}},
+                  "sampler": {"type": "independent", "sample_count": 1}}})
+    reading = float(np.asarray(mi.render(scene, spp=samples, seed=seed)).ravel()[0])
+    # calibration: the same meter looking at the emitter through a clear (mediumless, null) surface
+    clear = mi.load_dict({
+        "type": "scene", "integrator": {"type": "volpath", "max_depth": 4},
+        "light": {"type": "disk", "emitter": {"type": "area", "radiance": 1.0},
+                  "to_world": mi.ScalarTransform4f().translate([0, 0, 1e-3]).rotate([1, 0, 0], 180)},
+        "meter": {"type": "radiancemeter", "origin": [0, 0, -1e-4], "direction": [0, 0, 1],
+                  "film": {"type": "specfilm", "width": 1, "height": 1, "rfilter": {"type": "box"},
+                           "c0": {"type": "irregular", "wavelengths": band, "values": "1,1,1"}},
+                  "sampler": {"type": "independent", "sample_count": 1}}})
+    return reading / float(np.asarray(mi.render(clear, spp=16)).ravel()[0])

@@ -8,6 +8,7 @@ validated with an error naming file and field.
 from __future__ import annotations
 
 import copy
+import inspect
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,7 +17,9 @@ from typing import Any, Callable
 import numpy as np
 import trimesh
 
+from slsim import shapes
 from slsim.config import ConfigError, as_float, as_int, as_vector, check_keys
+from slsim.tissue import Material, material_from_value
 
 
 @dataclass(frozen=True)
@@ -60,11 +63,11 @@ class Motion:
 
 @dataclass(frozen=True, eq=False)
 class Shape:
-    """One surface: a triangle mesh (camera frame, mm) and its Lambertian albedo (0..1, grey)."""
+    """One surface: a triangle mesh (camera frame, mm) and what it is made of."""
 
     name: str
     mesh: trimesh.Trimesh
-    albedo: float
+    material: Material
     smooth: bool  # interpolate vertex normals when shading (curved shapes)
 
 
@@ -86,7 +89,7 @@ class Scene:
         for shape in self.shapes:
             mesh = shape.mesh.copy()
             mesh.apply_translation(offset)
-            moved.append(Shape(name=shape.name, mesh=mesh, albedo=shape.albedo, smooth=shape.smooth))
+            moved.append(Shape(name=shape.name, mesh=mesh, material=shape.material, smooth=shape.smooth))
         return Scene(name=self.name, description=self.description, rig=self.rig, shapes=tuple(moved),
                      record=self.record, motion=self.motion)
 
@@ -98,15 +101,43 @@ class Scene:
         return mesh
 
 
-def _plane(table: dict, source: str, field: str) -> tuple[trimesh.Trimesh, bool]:
-    check_keys(table, source=source, section=field, required=("type", "center_mm", "normal", "size_mm", "albedo"),
-               optional=("name",))
+#: Fields every [[shape]] table may hold besides its type's own: its name and what it is made of
+#: (exactly one of ``albedo``, a grey Lambertian paint, or ``material``, a tissue; see slsim.tissue).
+COMMON_KEYS = ("type", "name", "albedo", "material")
+
+#: One part of a shape: (name suffix, mesh, smooth shading, material or None for the shape's own).
+Part = tuple[str, trimesh.Trimesh, bool, "Material | None"]
+
+
+def _keys(table: dict, source: str, field: str, required: tuple, optional: tuple = ()) -> None:
+    check_keys(table, source=source, section=field, required=("type", *required),
+               optional=(*COMMON_KEYS[1:], *optional))
+
+
+def _frame(table: dict, source: str, field: str) -> tuple[np.ndarray, np.ndarray]:
+    """centre_mm (3,) and unit normal (3,) of a planar shape's table."""
     centre = np.array(as_vector(table["center_mm"], source=source, field=f"{field}.center_mm", length=3))
     normal = np.array(as_vector(table["normal"], source=source, field=f"{field}.normal", length=3))
-    size = as_vector(table["size_mm"], source=source, field=f"{field}.size_mm", length=2)
-    if np.linalg.norm(normal) == 0 or min(size) <= 0:
-        raise ConfigError(f"{source}: {field}: expected a non-zero normal and positive size_mm")
-    n = normal / np.linalg.norm(normal)
+    if np.linalg.norm(normal) == 0:
+        raise ConfigError(f"{source}: {field}.normal: expected a non-zero vector, got {normal.tolist()}")
+    return centre, normal / np.linalg.norm(normal)
+
+
+def _size(table: dict, source: str, field: str, key: str = "size_mm") -> tuple[float, float]:
+    size = as_vector(table[key], source=source, field=f"{field}.{key}", length=2)
+    if min(size) <= 0:
+        raise ConfigError(f"{source}: {field}.{key}: expected positive sizes, got {list(size)}")
+    return size
+
+
+def _plane(table: dict, source: str, field: str) -> list[Part]:
+    _keys(table, source, field, ("center_mm", "normal", "size_mm"), ("thickness_mm",))
+    centre, n = _frame(table, source, field)
+    size = _size(table, source, field)
+    if "thickness_mm" in table:  # a closed slab (needed for a volumetric medium)
+        thickness = as_float(table["thickness_mm"], source=source, field=f"{field}.thickness_mm", minimum=0,
+                             strict_min=True)
+        return [("", shapes.slab(center_mm=centre, normal=n, size_mm=size, thickness_mm=thickness), False, None)]
     helper = np.array([0.0, 1.0, 0.0]) if abs(n[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
     e1 = np.cross(helper, n)
     e1 /= np.linalg.norm(e1)
@@ -116,25 +147,104 @@ def _plane(table: dict, source: str, field: str) -> tuple[trimesh.Trimesh, bool]
     mesh = trimesh.Trimesh(corners, [[0, 1, 2], [0, 2, 3]], process=False)
     if np.dot(mesh.face_normals[0], n) < 0:
         mesh.invert()
-    return mesh, False
+    return [("", mesh, False, None)]
 
 
-def _sphere(table: dict, source: str, field: str) -> tuple[trimesh.Trimesh, bool]:
-    check_keys(table, source=source, section=field, required=("type", "center_mm", "radius_mm", "albedo"),
-               optional=("name", "subdivisions"))
+def _sphere(table: dict, source: str, field: str) -> list[Part]:
+    _keys(table, source, field, ("center_mm", "radius_mm"), ("subdivisions",))
     centre = as_vector(table["center_mm"], source=source, field=f"{field}.center_mm", length=3)
     radius = as_float(table["radius_mm"], source=source, field=f"{field}.radius_mm", minimum=0, strict_min=True)
     subdivisions = as_int(table.get("subdivisions", 5), source=source, field=f"{field}.subdivisions", minimum=1)
     mesh = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
     mesh.apply_translation(centre)
-    return mesh, True
+    return [("", mesh, True, None)]
 
 
-#: Shape builders by ``type``: (table, file, field) -> (mesh, smooth shading).
-SHAPE_TYPES: dict[str, Callable[[dict, str, str], tuple[trimesh.Trimesh, bool]]] = {
+def _mesh_file(table: dict, source: str, field: str) -> list[Part]:
+    """A user's mesh file (PLY, OBJ, STL, ...; path relative to the scene file), camera frame, mm."""
+    _keys(table, source, field, ("file",), ("scale", "translate_mm", "smooth"))
+    path = Path(str(table["file"]))
+    if not path.is_absolute():
+        path = Path(source).parent / path
+    if not path.is_file():
+        raise ConfigError(f"{source}: {field}.file: mesh file not found: {path}")
+    try:
+        mesh = trimesh.load_mesh(path, process=True)
+    except Exception as exc:  # trimesh raises many types for unreadable files
+        raise ConfigError(f"{source}: {field}.file: cannot read mesh {path} ({exc})") from exc
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise ConfigError(f"{source}: {field}.file: {path} holds no triangle mesh")
+    mesh.apply_scale(as_float(table.get("scale", 1.0), source=source, field=f"{field}.scale", minimum=0,
+                              strict_min=True))
+    mesh.apply_translation(as_vector(table.get("translate_mm", [0, 0, 0]), source=source,
+                                     field=f"{field}.translate_mm", length=3))
+    smooth = table.get("smooth", True)
+    if not isinstance(smooth, bool):
+        raise ConfigError(f"{source}: {field}.smooth: expected true or false, got {smooth!r}")
+    return [("", mesh, smooth, None)]
+
+
+#: The procedural scene library (slsim.shapes): type -> (generator, smooth shading). A [[shape]]
+#: table passes its other fields to the generator as keyword arguments (see its docstring).
+GENERATED_SHAPES = {
+    "slab": (shapes.slab, False),
+    "checkerboard": (shapes.checkerboard, False),
+    "heart": (shapes.heart_phantom, True),
+    "bowel": (shapes.bowel_lumen, True),
+    "polyp": (shapes.polyp_on_mucosa, True),
+    "liver": (shapes.liver_lobe, True),
+}
+#: The calibration board's extra fields: its pose from shapes.checkerboard_pose, and the ink's albedo.
+CHECKERBOARD_KEYS = ("pose_index", "n_poses", "ink_albedo")
+INK_ALBEDO = 0.05  # laser-printed black toner, ~5 % diffuse reflectance (modelled)
+
+
+def _generated(kind: str) -> Callable[[dict, str, str], list[Part]]:
+    generator, smooth = GENERATED_SHAPES[kind]
+    arguments = tuple(inspect.signature(generator).parameters)
+
+    def build(table: dict, source: str, field: str) -> list[Part]:
+        extra = CHECKERBOARD_KEYS if kind == "checkerboard" else ()
+        _keys(table, source, field, (), (*arguments, *extra))
+        kwargs = {k: v for k, v in table.items() if k in arguments}
+        try:
+            if "pose_index" in table:  # one of the calibration set's standard poses
+                fixed = [k for k in ("center_mm", "normal", "rotation_deg") if k in table]
+                if fixed:
+                    raise ValueError(f"pose_index: sets the board's pose; remove {', '.join(fixed)} (or pose_index)")
+                board = {k: kwargs[k] for k in ("squares", "square_mm") if k in kwargs}
+                kwargs.update(shapes.checkerboard_pose(index=table["pose_index"], n_poses=table.get("n_poses", 8),
+                                                       **board))
+            mesh = generator(**kwargs)
+        except (TypeError, ValueError) as exc:  # the generators' messages start with the argument's name
+            raise ConfigError(f"{source}: {field}.{exc}") from exc
+        if kind != "checkerboard":
+            return [("", mesh, smooth, None)]
+        ink_albedo = as_float(table.get("ink_albedo", INK_ALBEDO), source=source, field=f"{field}.ink_albedo",
+                              minimum=0, maximum=1)
+        white, ink = mesh
+        return [("", white, False, None), (".ink", ink, False, Material(albedo=ink_albedo))]
+
+    return build
+
+
+#: Shape builders by ``type``: (table, file, field) -> parts.
+SHAPE_TYPES: dict[str, Callable[[dict, str, str], list[Part]]] = {
     "plane": _plane,
     "sphere": _sphere,
+    "mesh": _mesh_file,
+    **{kind: _generated(kind) for kind in GENERATED_SHAPES},
 }
+
+
+def _shape_material(table: dict, source: str, field: str) -> Material:
+    if ("albedo" in table) == ("material" in table):
+        raise ConfigError(f"{source}: {field}: expected exactly one of 'albedo' (grey paint, 0..1) or "
+                          f"'material' (a tissue preset), got {'both' if 'albedo' in table else 'neither'}")
+    if "albedo" in table:
+        return Material(albedo=as_float(table["albedo"], source=source, field=f"{field}.albedo", minimum=0,
+                                        maximum=1))
+    return material_from_value(table["material"], source=source, field=f"{field}.material")
 
 
 def scene_from_dict(data: dict[str, Any], *, source: str = "<scene>") -> Scene:
@@ -162,10 +272,16 @@ def scene_from_dict(data: dict[str, Any], *, source: str = "<scene>") -> Scene:
         if not isinstance(table, dict) or table.get("type") not in SHAPE_TYPES:
             got = table.get("type") if isinstance(table, dict) else table
             raise ConfigError(f"{source}: {field}.type: expected one of {', '.join(SHAPE_TYPES)}, got {got!r}")
-        mesh, smooth = SHAPE_TYPES[table["type"]](table, source, field)
-        albedo = as_float(table["albedo"], source=source, field=f"{field}.albedo", minimum=0, maximum=1)
-        shapes.append(Shape(name=str(table.get("name", f"{table['type']}{i}")), mesh=mesh, albedo=albedo,
-                            smooth=smooth))
+        parts = SHAPE_TYPES[table["type"]](table, source, field)
+        material = _shape_material(table, source, field)
+        name = str(table.get("name", f"{table['type']}{i}"))
+        for suffix, mesh, smooth, part_material in parts:
+            part_material = part_material or material
+            if part_material.needs_medium and not mesh.is_watertight:
+                raise ConfigError(f"{source}: {field}: subsurface 'volumetric' puts a medium inside the shape and "
+                                  f"needs a closed (watertight) mesh; this {table['type']} is open (give it a "
+                                  "thickness / use a closed shape, or use subsurface = 'diffusion')")
+            shapes.append(Shape(name=name + suffix, mesh=mesh, material=part_material, smooth=smooth))
     return Scene(name=str(data["name"]), description=str(data.get("description", "")), rig=rig,
                  shapes=tuple(shapes), record=copy.deepcopy(data), motion=_motion(data.get("motion"), source))
 

@@ -9,6 +9,8 @@ from slsim.config import ConfigError
 SPECTRAL_ESTIMATORS = ("fibre", "film")
 EMITTER_MODELS = ("projector", "spots")
 CAPTURE_MODES = ("auto", "snapshot", "sequential")
+#: What lights the image: the SL projector, the endoscope's white light, or both at once.
+ILLUMINATIONS = ("sl", "white", "sl+white")
 #: progress callback: (fraction done 0..1, message)
 Progress = Callable[[float, str], None]
 
@@ -24,6 +26,10 @@ class RenderSettings:
     emitter: str = "projector"           # one of EMITTER_MODELS
     defensive_wavelengths: int = 1       # of the 4 wavelengths per path, drawn from the defensive density
     max_lanes_per_pass: int = 1 << 21    # bounds memory: ~2M paths in flight per pass
+    illumination: str = "sl"             # one of ILLUMINATIONS
+    white_light_power_w: float = 0.5     # endoscope light at the tip (point source by the lens), W, 380-780 nm
+    #: media: path length cap (vertices); None chooses it so that albedo^depth < 1e-3 (see slsim.render)
+    volumetric_max_depth: int | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.spp, bool) or not isinstance(self.spp, int) or self.spp < 1:
@@ -40,6 +46,14 @@ class RenderSettings:
         if self.defensive_wavelengths not in (1, 2, 3, 4):  # >= 1 keeps interreflections unbiased
             raise ConfigError(f"render.defensive_wavelengths: expected 1, 2, 3 or 4, "
                               f"got {self.defensive_wavelengths!r}")
+        if self.illumination not in ILLUMINATIONS:
+            raise ConfigError(f"render.illumination: expected one of {ILLUMINATIONS}, got {self.illumination!r}")
+        if not self.white_light_power_w > 0:
+            raise ConfigError(f"render.white_light_power_w: expected a positive number, got {self.white_light_power_w}")
+        if self.volumetric_max_depth is not None and (not isinstance(self.volumetric_max_depth, int)
+                                                      or self.volumetric_max_depth < 2):
+            raise ConfigError(f"render.volumetric_max_depth: expected an integer >= 2 or None, "
+                              f"got {self.volumetric_max_depth!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -31,7 +31,10 @@ SUPERCONTINUUM_FILE = "supercontinuum.csv"
 RGB_FILE = "rgb_nikon_d5100_npl.csv"
 MS8_FILE = "ms8_filters.toml"
 QE_ICX204_FILE = "qe_icx204_modelled.csv"  # read by slsim.sensor (cameras/*.toml name it)
-DATA_FILES: tuple[str, ...] = (SF11_FILE, SUPERCONTINUUM_FILE, RGB_FILE, MS8_FILE, QE_ICX204_FILE)
+HAEMOGLOBIN_FILE = "haemoglobin_prahl.csv"  # read by slsim.tissue
+WHITE_LIGHT_FILE = "white_light_d65.csv"
+DATA_FILES: tuple[str, ...] = (SF11_FILE, SUPERCONTINUUM_FILE, RGB_FILE, MS8_FILE, QE_ICX204_FILE, HAEMOGLOBIN_FILE,
+                               WHITE_LIGHT_FILE)
 
 PROVENANCE_KEYS = ("source", "units", "licence", "kind")
 KINDS = ("measured", "modelled")
@@ -186,6 +189,12 @@ def load_csv_spectra(path: str | Path, columns: Sequence[str] | None = None) -> 
 def load_supercontinuum() -> colour.SpectralDistribution:
     """Relative spectral power density of the supercontinuum source, 400-780 nm, max 1 (modelled)."""
     msds = load_csv_spectra(SPECTRA_DIR / SUPERCONTINUUM_FILE, columns=("wavelength_nm", "relative_power"))
+    return colour.SpectralDistribution(msds.values[:, 0], msds.wavelengths, name=msds.name)
+
+
+def load_white_light() -> colour.SpectralDistribution:
+    """Relative spectral power density of the endoscope's white light, 380-780 nm (D65, modelled)."""
+    msds = load_csv_spectra(SPECTRA_DIR / WHITE_LIGHT_FILE, columns=("wavelength_nm", "relative_power"))
     return colour.SpectralDistribution(msds.values[:, 0], msds.wavelengths, name=msds.name)
 
 

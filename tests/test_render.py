@@ -42,7 +42,7 @@ def _analytic_plane_image(scene, camera, filter_set, projector, rows, cols, sub=
     cos_incidence = np.abs(d @ normal)
     band = np.trapezoid(projector.fibre_spectra_w_per_nm[:, None, :] * filter_set.transmission[None],
                         WAVELENGTH_GRID_NM)
-    L = shape.albedo / np.pi * (weight * cos_incidence / r**2)[:, None] * band[np.maximum(fibre, 0)]
+    L = shape.material.albedo / np.pi * (weight * cos_incidence / r**2)[:, None] * band[np.maximum(fibre, 0)]
     return L.reshape(len(rows), sub * sub, -1).mean(axis=1), cos_incidence
 
 

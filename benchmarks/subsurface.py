@@ -1,0 +1,217 @@
+"""Subsurface modes: validation against adding-doubling, spot spread per wavelength, and cost per frame.
+
+1. Thick-slab total diffuse reflectance of each tissue preset, ``volumetric`` mode (Mitsuba volpath,
+   index-matched boundary, collimated normal light) vs iadpython (Prahl's adding-doubling, n = 1),
+   at 6 wavelengths 420-720 nm.
+2. One spot per fibre wavelength on a thick slab of each preset: total energy and 90 %-energy
+   radius, ``volumetric`` (reciprocal encircled-energy measurement) vs ``diffusion`` (its profile),
+   and the radius of the diffusion-mode spot as rendered (plot: results/subsurface_spread.png).
+3. Cost of a 1024 x 768 8-band frame of the heart phantom in each mode, and the noise of each at that
+   cost (relative std between two seeds inside the spot cores).
+
+Run: ``.venv/bin/python benchmarks/subsurface.py`` (~15 min on 2 cores); writes
+results/subsurface.json and prints the tables. ``--quick`` for a smoke run.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import resource
+import time
+from pathlib import Path
+
+import numpy as np
+
+from slsim import backend
+from slsim.camera import CameraConfig
+from slsim.diffusion import energy_radius_mm
+from slsim.filters import load_filter_set
+from slsim.projector import N_FIBRES, Projector, ProjectorConfig
+from slsim.scene import load_scene, scene_from_dict
+from slsim.settings import RenderSettings
+from slsim.tissue import load_tissue
+
+RESULTS = Path(__file__).resolve().parent / "results"
+PRESETS = ("silicone_heart_phantom", "bowel_mucosa_porcine", "liver")
+SLAB_WAVELENGTHS_NM = (420.0, 480.0, 540.0, 600.0, 660.0, 720.0)
+SPOT_TARGETS_NM = (440.0, 480.0, 520.0, 560.0, 600.0, 640.0, 680.0, 720.0)
+CROP_PX = 64         # crop camera around a rendered spot: 64 px, each r90 / 5 wide (+-6.4 r90)
+
+
+def slab_validation(samples: int) -> list[dict]:
+    from slsim.render import thick_slab_reflectance
+
+    rows = []
+    for name in PRESETS:
+        tissue = load_tissue(name)
+        for wl in SLAB_WAVELENGTHS_NM:
+            t0 = time.perf_counter()
+            rendered = thick_slab_reflectance(tissue, wl, samples=samples, seed=7)
+            reference = float(tissue.total_diffuse_reflectance(wl))
+            rows.append({"preset": name, "wavelength_nm": wl, "volumetric": rendered, "adding_doubling": reference,
+                         "relative_error": rendered / reference - 1.0, "time_s": time.perf_counter() - t0})
+            print(f"  slab {name:24s} {wl:5.0f} nm  volumetric {rendered:.4f}  iad {reference:.4f}  "
+                  f"{100 * (rendered / reference - 1):+5.1f} %", flush=True)
+    return rows
+
+
+def _slab_scene(preset: str, mode: str) -> dict:
+    return {"name": f"slab-{preset}", "shape": [{"type": "plane", "center_mm": [0.0, 0.0, 100.0],
+                                                 "normal": [0.0, 0.0, -1.0], "size_mm": [300.0, 300.0],
+                                                 "thickness_mm": 60.0,
+                                                 "material": {"preset": preset, "subsurface": mode}}]}
+
+
+def _spot_fibres(projector: Projector, scene) -> tuple[list[int], object]:
+    """The fibre nearest each target wavelength, among those whose spot lies near the pattern's centre."""
+    from slsim.truth import spot_truth
+
+    truth = spot_truth(scene, CameraConfig(), projector, scene.combined_mesh())
+    centre = np.nanmedian(truth.hit_mm[:, :2], axis=0)
+    central = np.flatnonzero(np.linalg.norm(truth.hit_mm[:, :2] - centre, axis=1) < 12.0)
+    wl = projector.centre_wavelength_nm
+    return [int(central[np.argmin(np.abs(wl[central] - t))]) for t in SPOT_TARGETS_NM], truth
+
+
+def _rendered_r90_mm(scene, fibre: int, hit_mm: np.ndarray, mm_per_px: float, spp: int) -> float:
+    """90 %-energy radius (mm) of fibre ``fibre``'s spot alone, rendered by a crop camera centred on it."""
+    from slsim.render import render_image
+
+    projector = Projector(ProjectorConfig(damaged_fibres=tuple((i, 0.0) for i in range(N_FIBRES) if i != fibre)))
+    x, y, z = hit_mm
+    focal = z / mm_per_px
+    camera = CameraConfig(width_px=CROP_PX, height_px=CROP_PX,
+                          hfov_deg=float(2 * np.degrees(np.arctan(CROP_PX / 2 / focal))),
+                          principal_offset_px=(float(-focal * x / z), float(-focal * y / z)))
+    image = render_image(scene, camera, load_filter_set("ms8"), projector, RenderSettings(spp=spp, seed=3)).sum(axis=2)
+    v, u = np.indices(image.shape)
+    total = image.sum()
+    r = np.hypot(u - (image * u).sum() / total, v - (image * v).sum() / total).ravel()
+    order = np.argsort(r)
+    return float(r[order][np.searchsorted(np.cumsum(image.ravel()[order]), 0.9 * total)]) * mm_per_px
+
+
+def spot_spread(samples: int) -> list[dict]:
+    """Per preset and fibre wavelength: 90 %-energy radius and total energy of a spot, volumetric vs diffusion.
+
+    volumetric: the encircled fraction C(r) of a pencil beam measured at 5 radii around the diffusion
+    radius and at r = 1 m (``spot_energy_fraction``, reciprocal measurement), r90 where C / C(1 m) = 0.9
+    (log-linear interpolation). diffusion: the radius of its tabulated profile; its energy is the
+    adding-doubling R_d it is normalised to. "rendered": r90 of the diffusion-mode spot as rendered
+    on a slab (includes the beam's footprint, ~0.5 mm).
+    """
+    from slsim.render import spot_energy_fraction
+
+    rows = []
+    for preset in PRESETS:
+        tissue = load_tissue(preset)
+        scene = scene_from_dict(_slab_scene(preset, "diffusion"), source="benchmark")
+        fibres, truth = _spot_fibres(Projector(), scene)
+        for fibre in fibres:
+            wl = float(Projector().centre_wavelength_nm[fibre])
+            mu_a, mu_s = float(tissue.absorption_per_mm(wl)), float(tissue.scattering_per_mm(wl))
+            medium = {"albedo": mu_s / (mu_a + mu_s), "anisotropy": tissue.anisotropy, "extinction_per_mm": mu_a + mu_s}
+            r90_diffusion = energy_radius_mm(0.9, **medium)
+            t0 = time.perf_counter()
+            radii = r90_diffusion * np.array([0.6, 0.8, 1.0, 1.25, 1.6])
+            fractions = np.array([spot_energy_fraction(tissue, wl, r, samples=samples, seed=5) for r in radii])
+            total = spot_energy_fraction(tissue, wl, 1000.0, samples=samples, seed=6)
+            encircled = np.maximum.accumulate(fractions / total)
+            r90_volumetric = float(np.exp(np.interp(0.9, encircled, np.log(radii))))
+            r_d = float(tissue.total_diffuse_reflectance(wl))
+            row = {"preset": preset, "fibre": fibre, "wavelength_nm": wl, "radii_mm": radii.tolist(),
+                   "encircled_fraction": encircled.tolist(),
+                   "volumetric": {"energy": total, "r90_mm": r90_volumetric, "time_s": time.perf_counter() - t0},
+                   "diffusion": {"energy": r_d, "r90_mm": r90_diffusion},
+                   "rendered_r90_mm": _rendered_r90_mm(scene, fibre, truth.hit_mm[fibre],
+                                                       float(np.clip(r90_diffusion / 5, 0.05, 1.0)), spp=16)}
+            row["energy_ratio"] = r_d / total
+            row["r90_ratio"] = r90_diffusion / r90_volumetric
+            rows.append(row)
+            print(f"  spot {preset:24s} fibre {fibre:3d} {wl:6.1f} nm  r90 volumetric {r90_volumetric:5.2f} mm, "
+                  f"diffusion {r90_diffusion:5.2f} mm ({100 * (row['r90_ratio'] - 1):+5.1f} %), rendered "
+                  f"{row['rendered_r90_mm']:5.2f} mm; energy {total:.4f} vs {r_d:.4f} "
+                  f"({100 * (row['energy_ratio'] - 1):+5.1f} %)", flush=True)
+    return rows
+
+
+def frame_cost(spp_by_mode: dict[str, int]) -> list[dict]:
+    from slsim.render import render_image
+
+    base = load_scene(Path(__file__).resolve().parents[1] / "scenes" / "heart_phantom.toml")
+    filters, projector, camera = load_filter_set("ms8"), Projector(), CameraConfig()
+    rows = []
+    for mode, spp in spp_by_mode.items():
+        record = json.loads(json.dumps(base.record))
+        record["shape"][0]["material"]["subsurface"] = mode
+        scene = scene_from_dict(record, source="benchmark")
+        images, times = [], []
+        for seed in (1, 2):
+            t0 = time.perf_counter()
+            images.append(render_image(scene, camera, filters, projector, RenderSettings(spp=spp, seed=seed)))
+            times.append(time.perf_counter() - t0)
+        mean = 0.5 * (images[0] + images[1])
+        core = mean > 0.5 * np.percentile(mean[mean > 0], 99.5)
+        noise = float(np.std((images[0] - images[1])[core]) / np.sqrt(2) / np.mean(mean[core]))
+        rows.append({"mode": mode, "spp": spp, "time_s": min(times), "spot_noise": noise})
+        print(f"  frame heart_phantom 1024x768 ms8 {mode:10s} {spp:4d} spp  {min(times):7.1f} s  "
+              f"spot noise {100 * noise:5.1f} %", flush=True)
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer samples (a smoke run, not the quoted figures)")
+    args = parser.parse_args()
+    variant = backend.select_variant()
+    q = args.quick
+    print("1. thick-slab total diffuse reflectance: volumetric vs adding-doubling")
+    slab = slab_validation(samples=1 << (13 if q else 17))
+    print("2. one spot at a time: 90 %-energy radius and energy, volumetric vs diffusion")
+    spread = spot_spread(samples=1 << (11 if q else 14))
+    print("3. cost of a heart-phantom frame (1024 x 768, 8 bands) per mode")
+    cost = frame_cost({"none": 4, "diffusion": 4, "volumetric": 1 if q else 2})
+    by_mode = {r["mode"]: r for r in cost}
+    vol, dif = by_mode["volumetric"], by_mode["diffusion"]
+    # Monte Carlo noise falls as 1/sqrt(time): the volumetric time that would match diffusion's noise
+    matched_s = vol["time_s"] * (vol["spot_noise"] / dif["spot_noise"]) ** 2
+    speedup = matched_s / dif["time_s"]
+    print(f"   at equal spp diffusion is {vol['time_s'] / dif['time_s']:.0f}x faster; at matched noise "
+          f"({100 * dif['spot_noise']:.1f} %) volumetric would take ~{matched_s:.2g} s: {speedup:.2g}x")
+    result = {"machine": platform.platform(), "variant": variant, "quick": q, "slab": slab, "spot_spread": spread,
+              "frame_cost": cost, "volumetric_matched_noise_s": matched_s, "diffusion_speedup_matched_noise": speedup,
+              "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    RESULTS.mkdir(exist_ok=True)
+    name = "subsurface_quick.json" if q else "subsurface.json"
+    (RESULTS / name).write_text(json.dumps(result, indent=1))
+    plot(spread, RESULTS / ("subsurface_spread_quick.png" if q else "subsurface_spread.png"))
+    print(f"wrote {RESULTS / name}")
+
+
+def plot(spread: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for preset, colour in zip(PRESETS, ("tab:grey", "tab:red", "tab:brown"), strict=True):
+        rows = sorted((r for r in spread if r["preset"] == preset), key=lambda r: r["wavelength_nm"])
+        wl = [r["wavelength_nm"] for r in rows]
+        axes[0].plot(wl, [r["volumetric"]["r90_mm"] for r in rows], "o-", color=colour, label=f"{preset} volumetric")
+        axes[0].plot(wl, [r["diffusion"]["r90_mm"] for r in rows], "x--", color=colour, label=f"{preset} diffusion")
+        axes[0].plot(wl, [r["rendered_r90_mm"] for r in rows], ":", color=colour, label=f"{preset} rendered")
+        axes[1].plot(wl, [100 * (r["energy_ratio"] - 1) for r in rows], "o-", color=colour, label=preset)
+    axes[0].set(xlabel="fibre wavelength (nm)", ylabel="90 %-energy radius (mm)", title="spot spread")
+    axes[1].set(xlabel="fibre wavelength (nm)", ylabel="diffusion / volumetric energy - 1 (%)",
+                title="spot energy, diffusion vs volumetric")
+    axes[1].axhspan(-5, 5, color="0.9")
+    axes[0].legend(fontsize=6)
+    axes[1].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,167 @@
+"""Radial subsurface profiles for the fast ``diffusion`` mode: how a pencil beam spreads in tissue.
+
+The profile R(r; lambda) is the diffuse exitance at distance r (mm) from where a pencil beam of unit
+power enters a thick slab (index-matched boundary), normalised here to unit integral
+(2 pi int R(r) r dr = 1); ``slsim.tissue`` supplies the total (adding-doubling R_d).
+
+It is computed by a small analog Monte Carlo (this project's code, independent of Mitsuba) with the
+tissue's Henyey-Greenstein phase function, in units of the mean free path: the profile depends only
+on the single-scattering albedo a = mu_s / (mu_s + mu_a), on g and on r mu_t. (The similarity
+relation, isotropic scattering with mu_s', was tried first: it gave 90 %-energy radii 5-12 % too
+small.) One table per (g, a node), interpolated in log(1 - a); each is computed once per process.
+
+Each beam also has a finite footprint (a biweight disc of the beam's radius on the surface), so the
+profile applied per beam is the footprint-convolved one (``beam_profiles``).
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+#: Radii in mean free paths, rho = r mu_t, of the tabulated annuli: 0, then log-spaced 1e-3 .. 1e4.
+RHO_EDGES = np.concatenate([[0.0], np.logspace(-3, 4, 141)])
+#: Albedo nodes: 1 - a log-spaced from 1e-4 (a = 0.9999) to 0.9 (a = 0.1).
+ONE_MINUS_ALBEDO_NODES = np.logspace(-4, np.log10(0.9), 25)
+MC_PHOTONS = 40_000
+PROFILE_TABLE_VERSION = 1  # bump when the walk or the tabulation changes (invalidates the disk cache)
+MC_SEED = 20130512
+#: Beams' profiles are tabulated out to the radius holding this fraction of their energy.
+PROFILE_ENERGY_FRACTION = 0.995
+PROFILE_SAMPLES = 96
+
+
+def monte_carlo_exit_radii(albedo: float, anisotropy: float = 0.0, *, n_photons: int = MC_PHOTONS,
+                           seed: int = MC_SEED) -> np.ndarray:
+    """Exit radii (in mean free paths, rho = r mu_t) of photons launched normally into a semi-infinite medium.
+
+    Analog walk: free paths ~ Exp(1), absorption with probability 1 - albedo at each collision,
+    Henyey-Greenstein scattering of mean cosine ``anisotropy``, escape when z < 0 (index-matched
+    boundary). Returns (n_escaped,) radii; n_escaped / n_photons estimates the total diffuse reflectance.
+    """
+    if not 0.0 < albedo < 1.0:
+        raise ValueError(f"albedo: expected a number in (0, 1), got {albedo}")
+    if not 0.0 <= anisotropy < 1.0:
+        raise ValueError(f"anisotropy: expected a number in [0, 1), got {anisotropy}")
+    g = anisotropy
+    rng = np.random.default_rng(seed)
+    x, y, z = np.zeros(n_photons), np.zeros(n_photons), np.zeros(n_photons)
+    ux, uy, uz = np.zeros(n_photons), np.zeros(n_photons), np.ones(n_photons)
+    radii = []
+    while x.size:
+        step = -np.log1p(-rng.random(x.size))
+        z_new = z + step * uz
+        escaped = z_new < 0
+        if escaped.any():
+            t = -z[escaped] / uz[escaped]
+            radii.append(np.hypot(x[escaped] + t * ux[escaped], y[escaped] + t * uy[escaped]))
+        keep = ~escaped & (rng.random(x.size) < albedo)
+        x, y, z = x[keep] + step[keep] * ux[keep], y[keep] + step[keep] * uy[keep], z_new[keep]
+        ux, uy, uz = ux[keep], uy[keep], uz[keep]
+        xi = rng.random(x.size)
+        if g > 0:  # HG: cos = (1 + g^2 - ((1 - g^2) / (1 - g + 2 g xi))^2) / (2 g)
+            cos_t = np.clip((1 + g * g - ((1 - g * g) / (1 - g + 2 * g * xi)) ** 2) / (2 * g), -1.0, 1.0)
+        else:
+            cos_t = 2.0 * xi - 1.0
+        sin_t, phi = np.sqrt(1.0 - cos_t * cos_t), 2.0 * np.pi * rng.random(x.size)
+        # rotate the scattering direction from the photon's frame into the medium frame
+        w = np.sqrt(np.maximum(1.0 - uz * uz, 0.0))
+        polar = w < 1e-6
+        w = np.where(polar, 1.0, w)
+        cp, sp = np.cos(phi), np.sin(phi)
+        ux, uy, uz = (np.where(polar, sin_t * cp, sin_t * (ux * uz * cp - uy * sp) / w + ux * cos_t),
+                      np.where(polar, sin_t * sp, sin_t * (uy * uz * cp + ux * sp) / w + uy * cos_t),
+                      np.where(polar, cos_t * np.sign(uz), -sin_t * cp * w + uz * cos_t))
+    return np.concatenate(radii) if radii else np.zeros(0)
+
+
+def cache_dir() -> Path:
+    """Where computed profile tables are kept: $SLSIM_CACHE_DIR, else $XDG_CACHE_HOME/slsim, else ~/.cache/slsim."""
+    if "SLSIM_CACHE_DIR" in os.environ:
+        return Path(os.environ["SLSIM_CACHE_DIR"])
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "slsim"
+
+
+@lru_cache(maxsize=None)
+def _node_profile(anisotropy: float, node: int) -> np.ndarray:
+    """Unit-integral exitance per unit area (in mfp^2) on RHO_EDGES annuli, for (g, albedo node).
+
+    Deterministic (seeded), so it is also kept on disk (``cache_dir``) and computed once per machine.
+    """
+    path = cache_dir() / f"diffusion-v{PROFILE_TABLE_VERSION}" / f"g{anisotropy:.4f}-node{node:02d}-{MC_PHOTONS}.npy"
+    if path.is_file():
+        return np.load(path)
+    radii = monte_carlo_exit_radii(1.0 - ONE_MINUS_ALBEDO_NODES[node], anisotropy, seed=MC_SEED + node)
+    counts, _ = np.histogram(radii, bins=RHO_EDGES)
+    profile = counts / max(counts.sum(), 1) / (np.pi * np.diff(RHO_EDGES ** 2))
+    try:  # atomic: a temporary file renamed into place (parallel workers may race; both write the same)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path.parent, suffix=".npy", delete=False) as tmp:
+            np.save(tmp, profile)
+        os.replace(tmp.name, path)
+    except OSError:
+        pass  # a read-only cache only costs the recomputation
+    return profile
+
+
+def unit_profile(albedo: float, anisotropy: float) -> np.ndarray:
+    """Unit-integral profile in mean-free-path units on RHO_EDGES annuli, interpolated in log(1 - a)."""
+    u = np.log(np.clip(1.0 - albedo, ONE_MINUS_ALBEDO_NODES[0], ONE_MINUS_ALBEDO_NODES[-1]))
+    nodes = np.log(ONE_MINUS_ALBEDO_NODES)
+    k = int(np.clip(np.searchsorted(nodes, u) - 1, 0, len(nodes) - 2))
+    t = (u - nodes[k]) / (nodes[k + 1] - nodes[k])
+    g = round(float(anisotropy), 4)
+    return (1.0 - t) * _node_profile(g, k) + t * _node_profile(g, k + 1)
+
+
+def radial_profile_per_mm2(r_mm: np.ndarray, *, albedo: float, anisotropy: float,
+                           extinction_per_mm: float) -> np.ndarray:
+    """Unit-integral exitance profile R(r) in mm^-2 at ``r_mm`` (any shape): annulus averages, linear in r."""
+    profile = unit_profile(albedo, anisotropy) * extinction_per_mm ** 2
+    centres = 0.5 * (RHO_EDGES[1:] + RHO_EDGES[:-1]) / extinction_per_mm
+    return np.interp(r_mm, centres, profile, right=0.0)
+
+
+def energy_radius_mm(fraction: float, *, albedo: float, anisotropy: float, extinction_per_mm: float) -> float:
+    """Radius (mm) of the disc holding ``fraction`` of the profile's energy (e.g. 0.9)."""
+    profile = unit_profile(albedo, anisotropy)
+    cumulative = np.concatenate([[0.0], np.cumsum(profile * np.pi * np.diff(RHO_EDGES ** 2))])
+    cumulative /= cumulative[-1]
+    return float(np.interp(fraction, cumulative, RHO_EDGES)) / extinction_per_mm
+
+
+def _footprint_points(n: int) -> np.ndarray:
+    """(n, 2) points of the unit disc distributed as the biweight beam profile (1 - rho^2)^2.
+
+    Radial CDF of (1 - rho^2)^2 rho: F = 1 - (1 - rho^2)^3, inverted; golden-angle spiral in angle.
+    """
+    u = (np.arange(n) + 0.5) / n
+    rho = np.sqrt(1.0 - (1.0 - u) ** (1.0 / 3.0))
+    angle = np.arange(n) * np.pi * (3.0 - np.sqrt(5.0))
+    return np.stack([rho * np.cos(angle), rho * np.sin(angle)], axis=-1)
+
+
+def beam_profiles(*, albedo: np.ndarray, anisotropy: np.ndarray, extinction_per_mm: np.ndarray,
+                  footprint_radius_mm: np.ndarray, n_footprint: int = 256) -> tuple[np.ndarray, np.ndarray]:
+    """Footprint-convolved unit-integral profiles, one per beam.
+
+    Inputs are (B,) arrays (single-scattering albedo, g, mu_t in mm^-1, footprint radius in mm).
+    Returns (r_max_mm (B,), table (B, PROFILE_SAMPLES) in mm^-2) with the profile sampled uniformly
+    on [0, r_max]; r_max holds PROFILE_ENERGY_FRACTION of the energy plus the footprint radius, and
+    the table is 0 beyond it.
+    """
+    disc = _footprint_points(n_footprint)
+    r_max = np.empty(len(albedo))
+    table = np.empty((len(albedo), PROFILE_SAMPLES))
+    for b, (a, g, mu_t, radius) in enumerate(zip(albedo, anisotropy, extinction_per_mm, footprint_radius_mm,
+                                                 strict=True)):
+        medium = {"albedo": a, "anisotropy": g, "extinction_per_mm": mu_t}
+        r_max[b] = energy_radius_mm(PROFILE_ENERGY_FRACTION, **medium) + radius
+        r = np.linspace(0.0, r_max[b], PROFILE_SAMPLES)
+        offsets = np.hypot(r[:, None] - radius * disc[None, :, 0], radius * disc[None, :, 1])
+        table[b] = radial_profile_per_mm2(offsets, **medium).mean(axis=1)
+        table[b, -1] = 0.0
+    return r_max, table
