@@ -1,10 +1,9 @@
 """slrecon: decoding, calibration and 3D reconstruction for the multispectral SL endoscope.
 
 Consumes images and calibration files; never imports the renderer (mitsuba), so it runs on real
-images as well as on slsim frames. The decoding stages arrive with issue 5, calibration and
-triangulation with issue 6.
+images as well as on slsim frames.
 
-Decoding stages so far (one module each; numpy in, numpy out, inputs never modified):
+Stages (one module each; numpy in, numpy out, inputs never modified):
 
 ``preprocess``  specular highlight removal, the paper's 7x7 Gaussian, colour vectors, spectral angle (eq. 1)
 ``wavelength``  ``WavelengthLUT``: colour vector -> wavelength and its uncertainty (Fig. 3)
@@ -21,7 +20,9 @@ Decoding stages so far (one module each; numpy in, numpy out, inputs never modif
 ``metrics``     the paper's Sen/Pre of detection and identification against slsim truth
 ``io``          ``read_frame``: slsim frame directories read with numpy/json; atomic output
 ``decode``      ``decode_frame`` / ``decode_image``: the whole decoder; ``write_outputs`` (csv, json, figure)
-``cli``         ``slrecon decode FRAME_DIR --method ncut|fast --out DIR`` (``python -m slrecon.cli``)
+``calibrate``   camera (OpenCV Zhang, checkerboard) and projector (rays through one centre) calibration
+``reconstruct`` triangulation of identified spots, rejection by ray-ray residual, PLY/CSV/mesh output
+``cli``         ``slrecon decode | calibrate | reconstruct | truth-calib`` (``python -m slrecon.cli``)
 ``synthetic_pattern``  probe-like calibrations and exact spot positions on planes/spheres, for tests
 
 Typical use on an (H, W, C) float image::
@@ -51,9 +52,17 @@ from slrecon.identify import identify as identify_spots
 from slrecon.metrics import DecodeMetrics, decode_metrics
 from slrecon.io import read_frame
 from slrecon.decode import DecodeResult, decode_frame, decode_image, write_outputs
+from slrecon.geometry import CalibrationError, save_calibration
+from slrecon.calibrate import (CalibrationInputError, CalibrationWarning, CameraCalibration, Checkerboard,
+                               PoseSpots, ProjectorCalibration, calibrate_camera, calibrate_frames,
+                               calibrate_projector, calibration_from_results, truth_calibration)
+from slrecon.reconstruct import ReconstructOptions, Reconstruction, reconstruct_frame, triangulate_spots
 
 __all__ = ["colour_vectors", "remove_specular", "smooth", "spectral_angle", "SEGMENT_METHODS", "Segmentation",
            "SegmentationWarning", "segment_spots", "WavelengthLUT", "Calibration", "load_calibration",
            "FilterCurves", "resolve_filter_set", "ReferencePattern", "Identification", "IdentifyOptions",
-           "identify_spots", "DecodeMetrics", "decode_metrics", "read_frame", "DecodeResult", "decode_frame", "decode_image",
-           "write_outputs"]
+           "identify_spots", "DecodeMetrics", "decode_metrics", "read_frame", "DecodeResult", "decode_frame",
+           "decode_image", "write_outputs", "CalibrationError", "save_calibration", "CalibrationInputError",
+           "CalibrationWarning", "CameraCalibration", "Checkerboard", "PoseSpots", "ProjectorCalibration",
+           "calibrate_camera", "calibrate_frames", "calibrate_projector", "calibration_from_results",
+           "truth_calibration", "ReconstructOptions", "Reconstruction", "reconstruct_frame", "triangulate_spots"]

@@ -1,4 +1,4 @@
-"""Command line: ``slrecon decode FRAME_DIR --method ncut|fast --out DIR``.
+"""Command line: ``slrecon decode``, ``slrecon calibrate``, ``slrecon reconstruct``, ``slrecon truth-calib``.
 
     slrecon decode FRAME_DIR [--method ncut|fast] --out DIR [--filters CURVES.csv|BANDS.toml|rgb|ms8]
                    [--calib FILE.json] [--plane-z-mm 100] [--image image_dn|image] [--no-figure] [--force]
@@ -8,6 +8,31 @@ record (``record.filter_set.spec``: rgb, ms8 or a recorded file) unless ``--filt
 the frame's calibration unless ``--calib`` is given. Writes DIR/spots.csv, DIR/decode.json (with the
 paper's detection and identification metrics when the frame has truth) and DIR/decode.png,
 atomically. Bad input prints one line ``slrecon: error: <file>: <field>: ...`` and exits with 2.
+
+    slrecon calibrate TARGET... --out CALIB.json [--board COLSxROWS --square-mm S [--hollow-fraction H]]
+                   [--truth-correspondences]
+                   [--method ncut|fast|ncut_components] [--decode-calib FILE.json] [--filters ...]
+                   [--min-poses-per-ray 2] [--max-point-residual-mm 1.0] [--fix-k3] [--force]
+
+Each TARGET is one board pose: a frame directory with a white-light image (``white_image_dn`` or
+``white_image`` in its arrays.npz) beside its SL image, or a directory holding ``white/`` and ``sl/``
+frame directories (slrecon.calibrate). The board is ``--board``/``--square-mm`` or the frames'
+``target`` record. Spots come from the decoder, which identifies them with ``--decode-calib``
+(default: each SL frame's own calibration), or from the frames' truth (``--truth-correspondences``).
+Writes the calibration file (format "slrecon-calibration" version 1, slrecon.geometry); a pose
+whose board is not found, or fibres seen on too few poses, print ``slrecon: warning: ...``.
+
+    slrecon reconstruct FRAME_DIR --calib CALIB.json --out DIR [--method ...] [--filters ...]
+                   [--image image_dn|image] [--truth-correspondences] [--max-residual-mm 0.5]
+                   [--plane-z-mm 100] [--no-mesh] [--force]
+
+Decodes the frame with the calibration and triangulates its spots (slrecon.reconstruct): DIR/points.ply,
+points.csv, mesh.ply (unless ``--no-mesh``) and reconstruct.json (counts, residuals, and the
+point-to-surface error against the frame's scene.ply when it has one), atomically.
+
+    slrecon truth-calib FRAME_DIR --out CALIB.json [--force]
+
+Writes the simulator's true calibration of a frame as a calibration file.
 
 (Console script, for pyproject.toml's [project.scripts]: ``slrecon = "slrecon.cli:main"``; until
 then ``python -m slrecon.cli``.)
@@ -19,10 +44,13 @@ import sys
 import warnings
 from pathlib import Path
 
+from slrecon.calibrate import (CalibrationInputError, CameraCalibrationOptions, Checkerboard,
+                               ProjectorCalibrationOptions, calibrate_frames, truth_calibration)
 from slrecon.decode import METHOD_ALIASES, DecodeError, decode_frame, write_outputs
 from slrecon.filters import FilterError, resolve_filter_set
-from slrecon.geometry import CalibrationError, load_calibration
+from slrecon.geometry import CalibrationError, load_calibration, save_calibration
 from slrecon.io import FrameReadError, read_frame
+from slrecon.reconstruct import ReconstructOptions, reconstruct_frame, write_reconstruction
 
 __all__ = ["main", "build_parser"]
 
@@ -33,7 +61,8 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="slrecon", description="Decode structured-light frames (spot segmentation and identification).")
+    p = _Parser(prog="slrecon", description="Decode structured-light frames (spot segmentation and identification), "
+                                           "calibrate the camera and projector, reconstruct 3-D points.")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
     d = sub.add_parser("decode", help="decode one frame directory")
     d.add_argument("frame", type=Path, help="frame directory (frame.json + arrays.npz, as written by slsim render)")
@@ -49,6 +78,50 @@ def build_parser() -> argparse.ArgumentParser:
                    help="which array to decode: image_dn (the camera's, when present) or image (noise-free)")
     d.add_argument("--no-figure", action="store_true", help="do not write decode.png")
     d.add_argument("--force", action="store_true", help="replace --out if it exists")
+
+    methods = ("ncut", "fast", "ncut_components")
+    c = sub.add_parser("calibrate", help="calibrate camera and projector from checkerboard poses")
+    c.add_argument("targets", type=Path, nargs="+", metavar="TARGET",
+                   help="one board pose each: a frame directory with a white-light image (arrays white_image_dn or white_image) "
+                        "and its SL image, or a directory with white/ and sl/ frame directories")
+    c.add_argument("--out", type=Path, required=True, help="calibration file to write (JSON)")
+    c.add_argument("--board", default=None, metavar="COLSxROWS",
+                   help="inner corners of the checkerboard, e.g. 9x6 (default: the frames' target record)")
+    c.add_argument("--square-mm", type=float, default=None, help="checkerboard square size, mm (with --board)")
+    c.add_argument("--hollow-fraction", type=float, default=0.0,
+                   help="hollow board: side of the white hole in each dark square / square size (with --board; "
+                        "default 0, solid squares)")
+    c.add_argument("--truth-correspondences", action="store_true",
+                   help="take the spots from the frames' truth instead of decoding them")
+    c.add_argument("--method", choices=methods, default="ncut", help="the decoder's segmentation (default ncut)")
+    c.add_argument("--decode-calib", type=Path, default=None,
+                   help="prior calibration the decoder identifies spots with (default: each SL frame's own)")
+    c.add_argument("--filters", default=None, help="the decoder's filter curves (as for decode)")
+    c.add_argument("--min-poses-per-ray", type=int, default=2, help="poses a fibre must be seen on (default 2)")
+    c.add_argument("--max-point-residual-mm", type=float, default=1.0,
+                   help="board points farther than this from their ray are outliers (default 1.0 mm)")
+    c.add_argument("--fix-k3", action="store_true", help="hold the distortion coefficient k3 at 0")
+    c.add_argument("--force", action="store_true", help="replace --out if it exists")
+
+    r = sub.add_parser("reconstruct", help="decode one frame and triangulate its spots")
+    r.add_argument("frame", type=Path, help="frame directory")
+    r.add_argument("--calib", type=Path, required=True, help="calibration file (or a frame.json)")
+    r.add_argument("--out", type=Path, required=True, help="output directory (replaced atomically)")
+    r.add_argument("--method", choices=methods, default="ncut", help="the decoder's segmentation (default ncut)")
+    r.add_argument("--filters", default=None, help="the decoder's filter curves (as for decode)")
+    r.add_argument("--image", choices=("image_dn", "image"), default="image_dn", help="which array to decode")
+    r.add_argument("--truth-correspondences", action="store_true",
+                   help="triangulate the frame's true spot positions and fibres instead of decoding")
+    r.add_argument("--max-residual-mm", type=float, default=ReconstructOptions.max_residual_mm,
+                   help="reject points whose camera and fibre rays pass farther apart (default 0.5 mm)")
+    r.add_argument("--plane-z-mm", type=float, default=100.0, help="the decoder's reference plane depth, mm")
+    r.add_argument("--no-mesh", action="store_true", help="do not write mesh.ply")
+    r.add_argument("--force", action="store_true", help="replace --out if it exists")
+
+    t = sub.add_parser("truth-calib", help="write a frame's true calibration as a calibration file")
+    t.add_argument("frame", type=Path, help="frame directory")
+    t.add_argument("--out", type=Path, required=True, help="calibration file to write (JSON)")
+    t.add_argument("--force", action="store_true", help="replace --out if it exists")
     return p
 
 
@@ -56,32 +129,104 @@ def _fmt(x: float) -> str:
     return "n/a" if x != x else f"{100 * x:.1f} %"
 
 
-def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        if args.out.exists() and not args.force:
-            raise FileExistsError(f"{args.out}: already exists (use --force to replace it)")
-        if not args.plane_z_mm > 0:
-            raise ValueError(f"--plane-z-mm: expected a positive depth, got {args.plane_z_mm}")
-        fd = read_frame(args.frame, prefer=args.image)
-        filters = resolve_filter_set(args.filters) if args.filters else None
-        calibration = load_calibration(args.calib) if args.calib else None
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # recorded in decode.json instead
-            res = decode_frame(fd, method=METHOD_ALIASES[args.method], filters=filters, calibration=calibration,
-                               plane_z_mm=args.plane_z_mm)
-        res = type(res)(**{**res.__dict__, "method": args.method})
-        write_outputs(res, args.out, figure=not args.no_figure)
-    except (FrameReadError, FilterError, CalibrationError, DecodeError, FileExistsError, ValueError) as exc:
-        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        print(f"slrecon: error: {msg}", file=sys.stderr)
-        return 2
+def _decode(args) -> str:
+    if not args.plane_z_mm > 0:
+        raise ValueError(f"--plane-z-mm: expected a positive depth, got {args.plane_z_mm}")
+    fd = read_frame(args.frame, prefer=args.image)
+    filters = resolve_filter_set(args.filters) if args.filters else None
+    calibration = load_calibration(args.calib) if args.calib else None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # recorded in decode.json instead
+        res = decode_frame(fd, method=METHOD_ALIASES[args.method], filters=filters, calibration=calibration,
+                           plane_z_mm=args.plane_z_mm)
+    res = type(res)(**{**res.__dict__, "method": args.method})
+    write_outputs(res, args.out, figure=not args.no_figure)
     line = f"wrote {args.out}: {res.n_spots} spots, {res.identification.n_identified} identified"
     if res.metrics is not None:
         m = res.metrics
         line += (f"; detection Sen {_fmt(m.sen_d)} Pre {_fmt(m.pre_d)}, identification Sen {_fmt(m.sen_i)} "
                  f"Pre {_fmt(m.pre_i)}")
-    print(line + f" ({res.timings_s['total']:.2f} s)")
+    return line + f" ({res.timings_s['total']:.2f} s)"
+
+
+def _board(args) -> Checkerboard | None:
+    if args.board is None:
+        if args.square_mm is not None:
+            raise ValueError("--square-mm: needs --board COLSxROWS")
+        return None
+    parts = args.board.lower().split("x")
+    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
+        raise ValueError(f"--board: expected COLSxROWS inner corners (e.g. 9x6), got {args.board!r}")
+    if args.square_mm is None:
+        raise ValueError("--square-mm: needed with --board")
+    return Checkerboard(inner_corners=(int(parts[0]), int(parts[1])), square_mm=args.square_mm,
+                        hollow_fraction=args.hollow_fraction)
+
+
+def _calibrate(args) -> str:
+    board = _board(args)
+    decode_cal = load_calibration(args.decode_calib) if args.decode_calib else None
+    filters = resolve_filter_set(args.filters) if args.filters else None
+    popts = ProjectorCalibrationOptions(min_poses=args.min_poses_per_ray,
+                                        max_point_residual_mm=args.max_point_residual_mm)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # calibrate_frames records its warnings in the quality record, printed below
+        cal = calibrate_frames(args.targets, board=board, truth_correspondences=args.truth_correspondences,
+                               method=METHOD_ALIASES[args.method], decode_calibration=decode_cal, filters=filters,
+                               camera_options=CameraCalibrationOptions(fix_k3=args.fix_k3),
+                               projector_options=popts)
+    for w in cal.quality["warnings"]:
+        print(f"slrecon: warning: {w}", file=sys.stderr)
+    save_calibration(cal, args.out, created_by="slrecon calibrate", overwrite=args.force)
+    q = cal.quality
+    c = cal.projector_centre_mm
+    return (f"wrote {args.out}: camera RMS {q['camera_rms_px']:.3f} px on {len(q['poses'])} poses "
+            f"({len(q['skipped_poses'])} skipped); projector centre ({c[0]:.2f}, {c[1]:.2f}, {c[2]:.2f}) mm, "
+            f"{cal.n_fibres} rays (fit RMS {q['centre_fit_rms_mm']:.3f} mm), "
+            f"{len(q['uncalibrated_fibres'])} fibres uncalibrated")
+
+
+def _reconstruct(args) -> str:
+    if not args.plane_z_mm > 0:
+        raise ValueError(f"--plane-z-mm: expected a positive depth, got {args.plane_z_mm}")
+    opts = ReconstructOptions(max_residual_mm=args.max_residual_mm)
+    cal = load_calibration(args.calib)
+    fd = read_frame(args.frame, prefer=args.image)
+    filters = resolve_filter_set(args.filters) if args.filters else None
+    rec, faces, summary = reconstruct_frame(fd, cal, method=METHOD_ALIASES[args.method], filters=filters,
+                                            truth_correspondences=args.truth_correspondences,
+                                            plane_z_mm=args.plane_z_mm, options=opts)
+    summary["calibration"] = str(args.calib)
+    write_reconstruction(rec, args.out, summary=summary, faces=None if args.no_mesh else faces, overwrite=True)
+    line = (f"wrote {args.out}: {rec.n_points} points of {summary['n_spots']} spots "
+            f"({summary['rejected_residual']} rejected by residual > {opts.max_residual_mm:g} mm)")
+    err = summary.get("surface_error_mm")
+    if err and err["n"]:
+        line += f"; surface error mean {err['mean_mm']:.3f} +- {err['std_mm']:.3f} mm, max {err['max_mm']:.3f} mm"
+    return line
+
+
+def _truth_calib(args) -> str:
+    cal = truth_calibration(args.frame)
+    save_calibration(cal, args.out, created_by=f"slsim truth ({args.frame})", overwrite=args.force)
+    return f"wrote {args.out}: true calibration of {args.frame} ({cal.n_fibres} rays)"
+
+
+COMMANDS = {"decode": _decode, "calibrate": _calibrate, "reconstruct": _reconstruct, "truth-calib": _truth_calib}
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        if args.out.exists() and not args.force:
+            raise FileExistsError(f"{args.out}: already exists (use --force to replace it)")
+        line = COMMANDS[args.command](args)
+    except (FrameReadError, FilterError, CalibrationError, CalibrationInputError, DecodeError, FileExistsError,
+            ValueError) as exc:
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        print(f"slrecon: error: {msg}", file=sys.stderr)
+        return 2
+    print(line)
     return 0
 
 

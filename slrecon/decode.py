@@ -227,7 +227,9 @@ def decode_frame(frame, *, method: str = "ncut", filters: FilterCurves | None = 
         truth_img = fd.truth["image"] if fd.truth["image"] is not None else fd.image
         countable = countable_fibres(visible, fd.truth["label"], truth_img, truth_uv_px=truth_uv,
                                      read_noise_e=read_noise)
-        metrics, match = decode_metrics(res.centroids_px, res.identification.fibre, truth_uv, visible,
+        # truth rows are fibre ids (slsim's spot table is one row per fibre, in id order); compare the
+        # reference's ids, not its row indices (a calibration may lack fibres)
+        metrics, match = decode_metrics(res.centroids_px, res.identification.fibre_id, truth_uv, visible,
                                         fd.truth["label"], countable)
     info = dict(res.info)
     info.update(frame=str(fd.path), image_source=fd.source, filters=filters.source,
@@ -253,8 +255,7 @@ def _spots_csv(res: DecodeResult) -> str:
               [f"{res.colour_sigma[i]:.6g}", f"{res.wavelength_nm[i]:.3f}", f"{res.wavelength_unc_nm[i]:.3f}",
                int(ident.fibre_id[i]), f"{ident.confidence[i]:.4f}", STAGES[int(ident.stage[i])]]
         if res.match is not None:
-            tf = int(res.match.truth_fibre[i])
-            row.append(int(res.reference.fibre_id[tf]) if tf >= 0 else -1)
+            row.append(int(res.match.truth_fibre[i]))  # truth rows are fibre ids (-1: no true spot)
         w.writerow(row)
     return buf.getvalue()
 

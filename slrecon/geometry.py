@@ -10,6 +10,29 @@ Fibre f's epipolar curve is the image of its ray: a straight line for a pinhole 
 bent curve with distortion. It is sampled here as a polyline of the projections of points on the
 ray at depths z (camera z) spaced uniformly in 1/z between ``z_range_mm`` (image position is
 close to linear in 1/z), and the epipolar distance of a spot is its distance to that polyline.
+
+Calibration file (``save_calibration`` / ``load_calibration``): one JSON object, format
+"slrecon-calibration", version 1; the keys of an slsim frame's ``calibration`` plus a header and
+a quality record::
+
+    format                "slrecon-calibration"
+    version               1 (a file of another version is refused)
+    created_by            free text: "slrecon calibrate", "slsim truth (FRAME)", ...
+    image_size_px         [width, height] or null
+    K                     [3][3] intrinsic matrix, px
+    distortion            [5] OpenCV k1 k2 p1 p2 k3
+    projector_centre_mm   [3] camera frame
+    fibre_id              [F] distinct ids of the fibres that have a ray (uncalibrated fibres are left out)
+    ray_direction         [F][3] unit vectors, camera frame; row i belongs to fibre_id[i]
+    centre_wavelength_nm  [F] (optional) each fibre's centre wavelength
+    quality               (optional, informative) e.g. camera_rms_px, poses [{name, rms_px, n_spots}],
+                          ray_fit_rms_mm [F] and ray_n_poses [F] (aligned with fibre_id),
+                          centre_fit_rms_mm, uncalibrated_fibres [{fibre_id, n_poses}], warnings
+
+``load_calibration`` also reads an slsim ``frame.json`` (its ``calibration``) and a bare
+calibration object without the header (what ``slrecon decode --calib`` accepted before).
+A missing key, a wrong shape, duplicate fibre ids or a missing (null) or non-finite ray is a
+``CalibrationError`` that names the file, the key and the fibre.
 """
 from __future__ import annotations
 
@@ -20,7 +43,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-__all__ = ["Calibration", "CalibrationError", "DEFAULT_Z_RANGE_MM", "load_calibration"]
+__all__ = ["Calibration", "CalibrationError", "DEFAULT_Z_RANGE_MM", "CALIBRATION_FORMAT", "CALIBRATION_VERSION",
+           "load_calibration", "save_calibration"]
+
+CALIBRATION_FORMAT = "slrecon-calibration"
+CALIBRATION_VERSION = 1
 
 #: Depth range (camera z, mm) over which fibre rays are projected for the epipolar test: an
 #: endoscope's working range around the 100 mm working distance, wide enough for the sphere
@@ -39,11 +66,41 @@ def _array(d: dict, key: str, shape: tuple, where: str) -> np.ndarray:
         a = np.asarray(d[key], dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise CalibrationError(f"{where}: {key}: expected numbers of shape {shape}, got {d[key]!r:.60}") from exc
-    if len(shape) != a.ndim or any(s is not None and s != n for s, n in zip(shape, a.shape)):
+    if len(shape) != a.ndim or any(s is not None and s != n for s, n in zip(shape, a.shape, strict=True)):
         raise CalibrationError(f"{where}: {key}: expected shape {tuple('N' if s is None else s for s in shape)}, "
                                f"got {a.shape}")
     if not np.all(np.isfinite(a)):
         raise CalibrationError(f"{where}: {key}: contains non-finite values")
+    return a
+
+
+def _fibre_list(ids: np.ndarray, limit: int = 10) -> str:
+    shown = ", ".join(str(int(i)) for i in ids[:limit])
+    return shown + (f", ... ({len(ids)} in all)" if len(ids) > limit else "")
+
+
+def _ray_row(r):
+    if r is None:
+        return [np.nan] * 3
+    if isinstance(r, (list, tuple)):
+        return [np.nan if x is None else x for x in r]
+    return r
+
+
+def _rays(d: dict, where: str) -> np.ndarray:
+    """ray_direction as (F, 3) float64; a null row becomes NaN (reported later by fibre id)."""
+    if "ray_direction" not in d:
+        raise CalibrationError(f"{where}: ray_direction: missing")
+    raw = d["ray_direction"]
+    if isinstance(raw, (list, tuple)):
+        raw = [_ray_row(r) for r in raw]
+    try:
+        a = np.asarray(raw, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise CalibrationError(f"{where}: ray_direction: expected numbers of shape (F, 3), "
+                               f"got {d['ray_direction']!r:.60}") from exc
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise CalibrationError(f"{where}: ray_direction: expected shape (F, 3), got {a.shape}")
     return a
 
 
@@ -54,6 +111,7 @@ class Calibration:
     K : (3, 3) intrinsic matrix, px. distortion : (5,) OpenCV k1 k2 p1 p2 k3. projector_centre_mm : (3,).
     ray_direction : (F, 3) unit vectors, camera frame. centre_wavelength_nm : (F,) or None.
     image_size_px : (width, height) or None. fibre_id : (F,) ids of the rays (default 0..F-1).
+    quality : the calibration file's informative ``quality`` record (module docstring) or None.
     """
 
     K: np.ndarray
@@ -63,6 +121,7 @@ class Calibration:
     centre_wavelength_nm: np.ndarray | None = None
     image_size_px: tuple[int, int] | None = None
     fibre_id: np.ndarray = field(default=None)
+    quality: dict | None = None
 
     def __post_init__(self):
         if self.fibre_id is None:
@@ -70,30 +129,53 @@ class Calibration:
 
     @classmethod
     def from_dict(cls, d: dict, *, where: str = "calibration") -> Calibration:
-        """From a dict like ``frame.json``'s ``calibration`` (extra keys are ignored)."""
+        """From a calibration file's object or a dict like ``frame.json``'s ``calibration`` (other keys are
+        ignored). A dict with a ``format`` key must be format "slrecon-calibration", version 1."""
         if not isinstance(d, dict):
             raise CalibrationError(f"{where}: expected a JSON object, got {type(d).__name__}")
+        if "format" in d:
+            if d["format"] != CALIBRATION_FORMAT:
+                raise CalibrationError(f"{where}: format: expected {CALIBRATION_FORMAT!r}, got {d['format']!r}")
+            if "version" not in d:
+                raise CalibrationError(f"{where}: version: missing")
+            if d["version"] != CALIBRATION_VERSION:
+                raise CalibrationError(f"{where}: version: this slrecon reads {CALIBRATION_FORMAT} version "
+                                       f"{CALIBRATION_VERSION}, the file is version {d['version']!r}")
         K = _array(d, "K", (3, 3), where)
         dist = _array(d, "distortion", (None,), where) if "distortion" in d else np.zeros(5)
         if dist.size not in (4, 5, 8, 12, 14):
             raise CalibrationError(f"{where}: distortion: expected 4, 5, 8, 12 or 14 OpenCV coefficients, "
                                    f"got {dist.size}")
         centre = _array(d, "projector_centre_mm", (3,), where)
-        rays = _array(d, "ray_direction", (None, 3), where)
+        rays = _rays(d, where)
+        ids = np.arange(len(rays))
+        if "fibre_id" in d:
+            fid = _array(d, "fibre_id", (len(rays),), where)
+            if np.any(fid != np.round(fid)):
+                raise CalibrationError(f"{where}: fibre_id: expected integers")
+            ids = fid.astype(np.int64)
+            uniq, count = np.unique(ids, return_counts=True)
+            if np.any(count > 1):
+                raise CalibrationError(f"{where}: fibre_id: fibre {_fibre_list(uniq[count > 1])} listed more than once")
         norm = np.linalg.norm(rays, axis=1)
-        if np.any(norm <= 0):
-            raise CalibrationError(f"{where}: ray_direction: zero-length direction")
-        wl = _array(d, "centre_wavelength_nm", (len(rays),), where) if "centre_wavelength_nm" in d else None
+        bad = ~(np.isfinite(norm) & (norm > 0))
+        if bad.any():
+            raise CalibrationError(f"{where}: ray_direction: fibre {_fibre_list(ids[bad])}: missing, non-finite or "
+                                   f"zero-length ray (leave an uncalibrated fibre out of fibre_id, or recalibrate)")
+        wl = _array(d, "centre_wavelength_nm", (len(rays),), where) if d.get("centre_wavelength_nm") is not None \
+            else None
         size = None
         if d.get("image_size_px") is not None:
             s = _array(d, "image_size_px", (2,), where)
             size = (int(s[0]), int(s[1]))
-        ids = (_array(d, "fibre_id", (len(rays),), where).astype(np.int64) if "fibre_id" in d
-               else np.arange(len(rays)))
+        quality = d.get("quality")
+        if quality is not None and not isinstance(quality, dict):
+            raise CalibrationError(f"{where}: quality: expected a JSON object, got {type(quality).__name__}")
         return cls(K=K, distortion=dist, projector_centre_mm=centre, ray_direction=rays / norm[:, None],
-                   centre_wavelength_nm=wl, image_size_px=size, fibre_id=ids)
+                   centre_wavelength_nm=wl, image_size_px=size, fibre_id=ids, quality=quality)
 
     def to_dict(self) -> dict:
+        """The calibration's fields as in an slsim frame's ``calibration`` (no header, no quality)."""
         out = {"K": self.K.tolist(), "distortion": self.distortion.tolist(),
                "projector_centre_mm": self.projector_centre_mm.tolist(), "ray_direction": self.ray_direction.tolist(),
                "fibre_id": self.fibre_id.tolist()}
@@ -101,6 +183,27 @@ class Calibration:
             out["centre_wavelength_nm"] = self.centre_wavelength_nm.tolist()
         if self.image_size_px is not None:
             out["image_size_px"] = list(self.image_size_px)
+        return out
+
+    def to_file_dict(self, *, created_by: str = "slrecon") -> dict:
+        """The calibration file's object (module docstring): header, fields and quality."""
+        out = {"format": CALIBRATION_FORMAT, "version": CALIBRATION_VERSION, "created_by": created_by,
+               "image_size_px": list(self.image_size_px) if self.image_size_px is not None else None}
+        out.update(self.to_dict())
+        if self.quality is not None:
+            out["quality"] = _json_ready(self.quality)
+        return out
+
+    def ray_index(self, fibre_id) -> np.ndarray:
+        """Row of each fibre id in ``ray_direction``: (N,) int64, -1 for an id without a ray."""
+        fid = np.asarray(fibre_id, dtype=np.int64).reshape(-1)
+        out = np.full(len(fid), -1, dtype=np.int64)
+        if self.n_fibres:
+            order = np.argsort(self.fibre_id)
+            ids = self.fibre_id[order]
+            pos = np.minimum(np.searchsorted(ids, fid), len(ids) - 1)
+            hit = ids[pos] == fid
+            out[hit] = order[pos[hit]]
         return out
 
     @property
@@ -182,34 +285,70 @@ class Calibration:
         inv = (1.0 / z[s]) * (1 - tt) + (1.0 / z[s + 1]) * tt
         return dist, 1.0 / inv
 
-    def triangulate(self, uv, fibres) -> tuple[np.ndarray, np.ndarray]:
+    def triangulate(self, uv, fibres, *, return_ranges: bool = False):
         """Midpoint triangulation of spots with their fibres: ((N, 3) points mm, (N,) gap mm between
-        the camera ray and the fibre ray at their closest approach). NaN for a fibre index < 0."""
+        the camera ray and the fibre ray at their closest approach). NaN for a fibre index < 0.
+
+        uv : (N, 2) px (distorted: undistorted here). fibres : (N,) row indices into the rays
+        (``ray_index`` maps fibre ids). With ``return_ranges`` also ((N,) camera range, (N,)
+        projector range) mm along the two rays at the closest approach (negative: behind)."""
         uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
-        fibres = np.asarray(fibres, dtype=np.int64)
+        fibres = np.asarray(fibres, dtype=np.int64).reshape(-1)
         out, gap = np.full((len(uv), 3), np.nan), np.full(len(uv), np.nan)
+        s_cam, t_proj = np.full(len(uv), np.nan), np.full(len(uv), np.nan)
         ok = fibres >= 0
-        if not ok.any():
-            return out, gap
-        r = self.pixel_rays(uv[ok])
-        d = self.ray_direction[fibres[ok]]
-        c = self.projector_centre_mm
-        # minimise |s r - (c + t d)|: [r.r, -r.d; r.d, -d.d] [s, t] = [r.c, d.c]
-        rd = np.einsum("ij,ij->i", r, d)
-        rc, dc = r @ c, d @ c
-        den = 1.0 - rd**2
-        den = np.where(np.abs(den) > 1e-12, den, np.nan)
-        s = (rc - rd * dc) / den
-        t = (rd * rc - dc) / den
-        p1, p2 = s[:, None] * r, c + t[:, None] * d
-        out[ok] = 0.5 * (p1 + p2)
-        gap[ok] = np.linalg.norm(p1 - p2, axis=1)
+        if ok.any():
+            r = self.pixel_rays(uv[ok])
+            d = self.ray_direction[fibres[ok]]
+            c = self.projector_centre_mm
+            # minimise |s r - (c + t d)|: [r.r, -r.d; r.d, -d.d] [s, t] = [r.c, d.c]
+            rd = np.einsum("ij,ij->i", r, d)
+            rc, dc = r @ c, d @ c
+            den = 1.0 - rd**2
+            den = np.where(np.abs(den) > 1e-12, den, np.nan)
+            s = (rc - rd * dc) / den
+            t = (rd * rc - dc) / den
+            p1, p2 = s[:, None] * r, c + t[:, None] * d
+            out[ok] = 0.5 * (p1 + p2)
+            gap[ok] = np.linalg.norm(p1 - p2, axis=1)
+            s_cam[ok], t_proj[ok] = s, t
+        if return_ranges:
+            return out, gap, s_cam, t_proj
         return out, gap
 
 
+def _json_ready(x):
+    """numpy values -> JSON values (non-finite floats -> null)."""
+    if isinstance(x, dict):
+        return {str(k): _json_ready(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple, np.ndarray)):
+        return [_json_ready(v) for v in (x.tolist() if isinstance(x, np.ndarray) else x)]
+    if isinstance(x, (float, np.floating)):
+        return float(x) if np.isfinite(x) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, np.bool_):
+        return bool(x)
+    return x
+
+
+def save_calibration(calibration: Calibration, path, *, created_by: str = "slrecon", overwrite: bool = False) -> Path:
+    """Write ``calibration`` as a calibration file (module docstring), atomically. The object is read
+    back with ``Calibration.from_dict`` before writing, so a file that is written can be loaded
+    (a NaN ray raises CalibrationError naming the fibre). Returns the path."""
+    from slrecon.io import write_file_atomic  # slrecon.io imports this module
+
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path}: already exists (use --force to replace it)")
+    d = calibration.to_file_dict(created_by=created_by)
+    Calibration.from_dict(d, where=str(path))
+    return write_file_atomic(path, json.dumps(d, indent=1) + "\n")
+
+
 def load_calibration(path) -> Calibration:
-    """A calibration JSON file: either the calibration object itself or a frame.json-like file with a
-    ``calibration`` key. Raises CalibrationError naming the file and field."""
+    """A calibration file (format "slrecon-calibration", version 1), an slsim ``frame.json`` (its
+    ``calibration``) or a bare calibration object. Raises CalibrationError naming the file and field."""
     path = Path(path)
     try:
         data = json.loads(path.read_text())
