@@ -114,13 +114,17 @@ class Checkerboard:
 @dataclass(frozen=True)
 class CameraCalibrationOptions:
     """min_poses : fewest usable poses (>= CAMERA_MIN_POSES). fix_k3 : hold k3 at 0 (for few poses or a
-    narrow field, where k3 is poorly determined). subpix_half_window_px : cornerSubPix half window
+    narrow field, where k3 is poorly determined). zero_tangent : hold p1 = p2 = 0, for a lens without
+    decentering (a rigid endoscope's rod lenses are centred): the tangential terms trade off against
+    the principal point, and on slsim's 16-pose set freeing them moved it by 0.8 px instead of 0.2 px.
+    subpix_half_window_px : cornerSubPix half window
     (None: 0.8 x the width of the dark squares' frame, i.e. 0.4 (1 - hollow_fraction) x the smallest
     corner spacing in the image, clipped to 2-10 px, so the window reaches neither a neighbouring
     corner nor the edges of a hollow square's hole, which would bias the refinement)."""
 
     min_poses: int = CAMERA_MIN_POSES
     fix_k3: bool = False
+    zero_tangent: bool = False
     subpix_half_window_px: int | None = None
 
     def __post_init__(self):
@@ -307,7 +311,7 @@ def calibrate_camera_from_corners(corners: Mapping[str, np.ndarray], board: Chec
         if np.shape(corners[n]) != (len(obj), 2):
             raise CalibrationInputError(f"{n}: expected {len(obj)} corners (N, 2), got shape {np.shape(corners[n])}")
     img_pts = [np.asarray(corners[n], dtype=np.float32).reshape(-1, 1, 2) for n in names]
-    flags = cv2.CALIB_FIX_K3 if opts.fix_k3 else 0
+    flags = (cv2.CALIB_FIX_K3 if opts.fix_k3 else 0) | (cv2.CALIB_ZERO_TANGENT_DIST if opts.zero_tangent else 0)
     criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
     size = (int(image_size_px[0]), int(image_size_px[1]))
     rms, K, dist, rvecs, tvecs = cv2.calibrateCamera([obj.reshape(-1, 1, 3)] * len(names), img_pts, size, None,

@@ -12,7 +12,7 @@ atomically. Bad input prints one line ``slrecon: error: <file>: <field>: ...`` a
     slrecon calibrate TARGET... --out CALIB.json [--board COLSxROWS --square-mm S [--hollow-fraction H]]
                    [--truth-correspondences]
                    [--method ncut|fast|ncut_components] [--decode-calib FILE.json] [--filters ...]
-                   [--min-poses-per-ray 2] [--max-point-residual-mm 1.0] [--fix-k3] [--force]
+                   [--min-poses-per-ray 2] [--max-point-residual-mm 1.0] [--fix-k3] [--zero-tangent] [--force]
 
 Each TARGET is one board pose: a frame directory with a white-light image (``white_image_dn`` or
 ``white_image`` in its arrays.npz) beside its SL image, or a directory holding ``white/`` and ``sl/``
@@ -101,6 +101,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--max-point-residual-mm", type=float, default=1.0,
                    help="board points farther than this from their ray are outliers (default 1.0 mm)")
     c.add_argument("--fix-k3", action="store_true", help="hold the distortion coefficient k3 at 0")
+    c.add_argument("--zero-tangent", action="store_true",
+                   help="hold the tangential distortion p1, p2 at 0 (a centred lens, e.g. a rigid endoscope)")
     c.add_argument("--force", action="store_true", help="replace --out if it exists")
 
     r = sub.add_parser("reconstruct", help="decode one frame and triangulate its spots")
@@ -173,7 +175,8 @@ def _calibrate(args) -> str:
         warnings.simplefilter("ignore")  # calibrate_frames records its warnings in the quality record, printed below
         cal = calibrate_frames(args.targets, board=board, truth_correspondences=args.truth_correspondences,
                                method=METHOD_ALIASES[args.method], decode_calibration=decode_cal, filters=filters,
-                               camera_options=CameraCalibrationOptions(fix_k3=args.fix_k3),
+                               camera_options=CameraCalibrationOptions(fix_k3=args.fix_k3,
+                                                                       zero_tangent=args.zero_tangent),
                                projector_options=popts)
     for w in cal.quality["warnings"]:
         print(f"slrecon: warning: {w}", file=sys.stderr)

@@ -13,7 +13,9 @@ Layout of a frame directory (format "slsim-frame", version 1)::
                  band_time_s (C,), band_spot_uv_px (C, 127, 2), band_spot_status (C, 127),
                  band_label (C, H, W): truth of each channel's own exposure (sequential capture);
                  raw_dn (H, W) RGGB Bayer plane or (H, W, C) uint16, image_dn (H, W, C) uint16 (what
-                 a decoder receives: demosaiced, or the band stack), exposure_s (E,) per exposure
+                 a decoder receives: demosaiced, or the band stack), exposure_s (E,) per exposure;
+                 white_image (H, W, C) float32 (same units as image) and white_image_dn (H, W, C)
+                 uint16: the scene under the endoscope's white light alone (calibration, texture)
     spots.csv    the per-fibre truth as a table (fibre_id, wavelength, hit point, u/v, status, ...)
     scene.ply    the ground-truth mesh (camera frame, mm)
     preview.png  false-colour picture; labels.png the same with the true spot labels drawn on it
@@ -38,7 +40,7 @@ FRAME_VERSION = 1
 RADIANCE_UNITS = "W mm^-2 sr^-1 (linear radiance integrated against each channel's response)"
 ELECTRON_UNITS = "mean photo-electrons per pixel per exposure (noise-free)"
 OPTIONAL_ARRAYS = ("band_time_s", "band_spot_uv_px", "band_spot_status", "band_label", "raw_dn", "image_dn",
-                   "exposure_s")
+                   "exposure_s", "white_image", "white_image_dn")
 
 
 class FrameFormatError(ValueError):
@@ -65,6 +67,8 @@ class Frame:
     raw_dn: np.ndarray | None = None
     image_dn: np.ndarray | None = None
     exposure_s: np.ndarray | None = None
+    white_image: np.ndarray | None = None
+    white_image_dn: np.ndarray | None = None
 
     @property
     def visible(self) -> np.ndarray:

@@ -14,9 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
-from slsim import backend, bayer, preview, spectra
+from slsim import backend, bayer, preview, shapes, spectra
 from slsim import sensor as sensor_model
 from slsim.camera import CameraConfig
+from slsim.config import ConfigError
 from slsim.filters import FilterSet, load_filter_set
 from slsim.frame import ELECTRON_UNITS, RADIANCE_UNITS, Frame, save_frame
 from slsim.projector import Projector, ProjectorConfig
@@ -68,13 +69,16 @@ def _band_seed(seed: int, exposure: int) -> int:
 def make_frame(scene: Scene, camera: CameraConfig, filter_set: FilterSet, projector: Projector,
                settings: RenderSettings, *, capture: CaptureSettings = CaptureSettings(),
                sensor: SensorConfig | None = None, exposure_s: float | None = None,
-               variant: str | None = None, progress: Progress | None = None) -> Frame:
+               variant: str | None = None, white_image: bool = False, progress: Progress | None = None) -> Frame:
     """Render and label one frame.
 
     ``capture``: one snapshot, or one exposure per channel (filter wheel) at the capture frame
     rate, each with the scene moved by its motion and with its own truth. ``sensor``: when given,
     the render is in photo-electrons and the sensor model writes ``raw_dn`` / ``image_dn``
     (``exposure_s`` None: auto-exposure per exposure). ``variant`` as in backend.select_variant.
+    ``white_image``: also render the scene under the endoscope's white light alone (projector off,
+    all channels at once, the first exposure's pose) into ``white_image`` (and ``white_image_dn``
+    through the sensor, auto-exposed on its own): the calibration and texture image.
     """
     chosen = backend.select_variant(variant)
     from slsim.render import render_image  # needs the variant set
@@ -99,6 +103,10 @@ def make_frame(scene: Scene, camera: CameraConfig, filter_set: FilterSet, projec
                                             replace(settings, seed=_band_seed(settings.seed, p)), report)
         mesh = moved.combined_mesh()
         truth_at[time_s] = (spot_truth(moved, camera, projector, mesh), pixel_truth(moved, camera, projector, mesh))
+    if white_image:
+        white = render_image(scene.at_time(times[0]), camera, rendered_set, projector,
+                             replace(settings, illumination="white", seed=_band_seed(settings.seed, 2000)),
+                             lambda fraction, message: progress(1.0, f"white light: {message}"))
     truths = [(t, *truth_at[t if scene.motion is not None else 0.0]) for t in times]
     _, spots, pixels = truths[0]
     record = {
@@ -106,6 +114,7 @@ def make_frame(scene: Scene, camera: CameraConfig, filter_set: FilterSet, projec
         "scene": scene.record, "camera": camera.to_dict(), "filter_set": _filter_record(filter_set),
         "projector": projector.config.to_dict(), "render": settings.to_dict(), "capture": capture.to_dict(),
         "sensor": None if sensor is None else asdict(sensor), "exposure_s": exposure_s,
+        "white_image": white_image,
     }
     optional: dict = {}
     if mode == "sequential":
@@ -118,6 +127,11 @@ def make_frame(scene: Scene, camera: CameraConfig, filter_set: FilterSet, projec
         image, sensor_arrays = _expose(image, groups, camera, sensor, exposure_s, settings.seed, mode)
         optional.update(sensor_arrays)
         units = ELECTRON_UNITS
+        if white_image:
+            white, white_arrays = _expose(white, [everything], camera, sensor, None, settings.seed + 1, "snapshot")
+            optional["white_image_dn"] = white_arrays["image_dn"]
+    if white_image:
+        optional["white_image"] = white
     return Frame(image=image, channels=filter_set.names, depth_mm=pixels.depth_mm, normal=pixels.normal,
                  label=pixels.label, spots=spots.table(), calibration=true_calibration(camera, projector, scene),
                  record=record, image_units=units, **optional)
@@ -154,7 +168,8 @@ def render_record(record: dict, *, progress: Progress | None = None) -> Frame:
                       CameraConfig(**record["camera"]), _filter_from_record(record["filter_set"]),
                       Projector(ProjectorConfig(**projector_cfg)), RenderSettings(**record["render"]),
                       capture=CaptureSettings(**record.get("capture", {})), sensor=sensor,
-                      exposure_s=record.get("exposure_s"), variant=record["variant"], progress=progress)
+                      exposure_s=record.get("exposure_s"), variant=record["variant"],
+                      white_image=record.get("white_image", False), progress=progress)
 
 
 def write_frame(frame: Frame, out_dir: str | Path, *, overwrite: bool = False,
@@ -172,6 +187,64 @@ def write_frame(frame: Frame, out_dir: str | Path, *, overwrite: bool = False,
         signal_dn = frame.image_dn.astype(np.float32) - frame.record["sensor"]["black_level_dn"]
         camera_picture = preview.false_colour(np.clip(signal_dn, 0.0, None), peaks)
         extra["preview_dn.png"] = lambda p: preview.write_png(p, camera_picture)
+    if frame.white_image is not None:
+        white = frame.white_image if frame.white_image_dn is None else np.clip(
+            frame.white_image_dn.astype(np.float32) - frame.record["sensor"]["black_level_dn"], 0.0, None)
+        white_picture = preview.false_colour(white, peaks)
+        extra["white.png"] = lambda p: preview.write_png(p, white_picture)
     if scene is not None:
         extra["scene.ply"] = lambda p: scene.combined_mesh().export(p)
     return save_frame(frame, out_dir, overwrite=overwrite, extra_files=extra)
+
+
+CALIBRATION_SCENE = Path(__file__).resolve().parents[1] / "scenes" / "calibration.toml"
+
+
+def render_calibration_set(out_dir: str | Path, *, camera: CameraConfig, filter_set: FilterSet,
+                           settings: RenderSettings, n_poses: int = 8, n_field_poses: int = 8,
+                           sensor: SensorConfig | None = None,
+                           scene_file: str | Path = CALIBRATION_SCENE, capture: CaptureSettings | None = None,
+                           progress: Progress | None = None) -> list[Path]:
+    """Render the calibration target for ``slrecon calibrate``: ``out_dir/pose{i}``, each a frame holding
+    the SL image and the white-light image (``white_image[_dn]``).
+
+    Poses 0..n_poses-1 are the standard, spot-carrying poses (shapes.checkerboard_pose); then
+    ``n_field_poses`` more spread the board over the whole field of view (shapes.checkerboard_field_pose:
+    mostly for the camera's intrinsics and distortion). ``scene_file``'s first shape must be a
+    checkerboard. Poses already on disk (complete: frames are written atomically) are kept, so an
+    interrupted set resumes where it stopped. Returns the pose directories.
+    """
+    import tomllib
+
+    from slsim.scene import scene_from_dict
+
+    base = tomllib.loads(Path(scene_file).read_text())
+    board = (base.get("shape") or [{}])[0]
+    if board.get("type") != "checkerboard":
+        raise ConfigError(f"{scene_file}: shape[0].type: expected 'checkerboard' (a calibration target), "
+                          f"got {board.get('type')!r}")
+    for key in ("center_mm", "normal", "rotation_deg", "pose_index", "n_poses"):
+        board.pop(key, None)
+    layout = {k: board[k] for k in ("squares", "square_mm") if k in board}
+    progress = progress or (lambda fraction, message: None)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    poses, total = [], n_poses + n_field_poses
+    for i in range(total):
+        target = out_dir / f"pose{i}"
+        poses.append(target)
+        if (target / "frame.json").is_file():
+            continue
+        pose = (shapes.checkerboard_pose(index=i, n_poses=n_poses, **layout) if i < n_poses
+                else shapes.checkerboard_field_pose(index=i - n_poses, n_poses=n_field_poses, **layout))
+        scene = scene_from_dict({**base, "shape": [{**board, **pose}, *base["shape"][1:]]},
+                                source=f"{scene_file} (pose {i})")
+
+        def report(fraction: float, message: str, i: int = i) -> None:
+            progress((i + fraction) / total, f"pose {i + 1}/{total}: {message}")
+
+        frame = make_frame(scene, camera, filter_set, Projector(), replace(settings, seed=settings.seed + i),
+                           capture=capture or CaptureSettings(), sensor=sensor, white_image=True, progress=report)
+        write_frame(frame, target, scene=scene, peak_wavelength_nm=filter_set.peak_wavelength_nm)
+    progress(1.0, f"{total} poses")
+    return poses

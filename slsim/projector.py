@@ -202,13 +202,17 @@ class Projector:
         (1-D aperture of width core_diameter: a modelled simplification of the disc) at an offset set
         by the prism's dispersion, so a band's width is ~ core / (dx/dlambda): narrower in the blue.
         """
+        return (self.source_spectrum_w_per_nm[None, :] * self._acceptance
+                * self.config.coupling_efficiency * self.transmission[:, None])
+
+    @cached_property
+    def _acceptance(self) -> np.ndarray:
+        """(127, L) fraction of each wavelength's focused spot that enters each fibre's core."""
         c = self.config
         offset_mm = self.array_position_mm(WAVELENGTH_GRID_NM)[None, :] - self.fibre_array_position_mm()[:, None]
         half_core, sigma = c.core_diameter_um * 5e-4, c.focus_spot_um * 5e-4
         s2 = np.sqrt(2.0) * sigma
-        acceptance = 0.5 * (erf((half_core - offset_mm) / s2) + erf((half_core + offset_mm) / s2))
-        return (self.source_spectrum_w_per_nm[None, :] * acceptance
-                * c.coupling_efficiency * self.transmission[:, None])
+        return 0.5 * (erf((half_core - offset_mm) / s2) + erf((half_core + offset_mm) / s2))
 
     @cached_property
     def fibre_power_w(self) -> np.ndarray:
@@ -224,7 +228,7 @@ class Projector:
     @cached_property
     def bandwidth_nm(self) -> np.ndarray:
         """(127,) full width at half maximum of each fibre's band, nm, measured on S_i(lambda) / source."""
-        shape = self.fibre_spectra_w_per_nm / np.maximum(self.source_spectrum_w_per_nm, 1e-300)
+        shape = self._acceptance  # S_i / source, up to constants: independent of a (broken) fibre's transmission
         widths = np.empty(N_FIBRES)
         for i, row in enumerate(shape):
             above = np.nonzero(row >= 0.5 * row.max())[0]

@@ -21,6 +21,7 @@ in W / (mm^2 sr), channels in filter-set (band) order.
 """
 from __future__ import annotations
 
+from dataclasses import replace
 
 import drjit as dr
 import mitsuba as mi
@@ -178,12 +179,14 @@ def _specular_lobe(tissue: TissueOptics, weight: float = 1.0) -> dict:
             "specular_reflectance": {"type": "uniform", "value": weight}}
 
 
-def material_dicts(material: Material) -> tuple[dict, dict | None]:
+def material_dicts(material: Material, *, broad_light: bool = False) -> tuple[dict, dict | None]:
     """Mitsuba BSDF dict and interior medium dict (or None) of a material.
 
     grey: two-sided Lambertian. Tissue, ``none``: F0 specular + (1 - F0) Lambertian with
     ``lambertian_albedo``; ``diffusion``: the F0 specular lobe only (the estimator adds the
-    subsurface light); ``volumetric``: an index-matched (null) boundary blended with the F0 specular
+    subsurface light of the projector's beams), or, with ``broad_light`` (the white light alone),
+    as ``none``: under broad illumination the radial profile integrates out to the same albedo;
+    ``volumetric``: an index-matched (null) boundary blended with the F0 specular
     lobe, and a homogeneous medium (mu_t in mm^-1, single-scattering albedo, HG phase) inside.
     """
     if material.tissue is None:
@@ -191,11 +194,11 @@ def material_dicts(material: Material) -> tuple[dict, dict | None]:
                                                                                 "value": material.albedo}}}, None
     tissue = material.tissue
     f0 = tissue.specular_reflectance
-    if material.subsurface == "none":
+    if material.subsurface == "none" or (material.subsurface == "diffusion" and broad_light):
         diffuse = {"type": "diffuse", "reflectance": _irregular(tissue.lambertian_albedo(_MATERIAL_GRID_NM))}
         return {"type": "twosided", "bsdf": {"type": "blendbsdf", "weight": f0, "bsdf_0": diffuse,
                                              "bsdf_1": _specular_lobe(tissue)}}, None
-    if material.subsurface == "diffusion":
+    if material.subsurface == "diffusion" and not broad_light:
         return {"type": "twosided", "bsdf": _specular_lobe(tissue, f0)}, None
     mu_a, mu_s = tissue.absorption_per_mm(_MATERIAL_GRID_NM), tissue.scattering_per_mm(_MATERIAL_GRID_NM)
     medium = {"type": "homogeneous", "sigma_t": _irregular(mu_a + mu_s), "albedo": _irregular(mu_s / (mu_a + mu_s)),
@@ -217,8 +220,8 @@ def volumetric_max_depth(scene: Scene, settings: RenderSettings) -> int:
     return int(np.clip(np.ceil(np.log(_VOLUMETRIC_TRUNCATION) / np.log(a_max)), 64, 200_000))
 
 
-def _mitsuba_mesh(name: str, mesh, material: Material, smooth: bool) -> mi.Mesh:
-    bsdf, medium = material_dicts(material)
+def _mitsuba_mesh(name: str, mesh, material: Material, smooth: bool, broad_light: bool) -> mi.Mesh:
+    bsdf, medium = material_dicts(material, broad_light=broad_light)
     props = mi.Properties()
     props["bsdf"] = mi.load_dict(bsdf)
     if medium is not None:
@@ -274,7 +277,8 @@ def build_scene(scene: Scene, projector: Projector, settings: RenderSettings,
         integrator = {"type": "path", "max_depth": settings.max_depth}
     d = {"type": "scene", "integrator": integrator}
     for i, shape in enumerate(scene.shapes):  # keys name the shapes: DiffusionTerm reads them back
-        d[f"shape{i:02d}"] = _mitsuba_mesh(shape.name, shape.mesh, shape.material, shape.smooth)
+        d[f"shape{i:02d}"] = _mitsuba_mesh(shape.name, shape.mesh, shape.material, shape.smooth,
+                                           broad_light=settings.illumination == "white")
     if settings.illumination != "white":
         if settings.emitter == "projector":
             emitter = ProjectorEmitter(mi.Properties(), projector, scene.rig)
@@ -566,10 +570,21 @@ def _film_sensor(camera: CameraConfig, filter_set: FilterSet, settings: RenderSe
 
 def render_image(scene: Scene, camera: CameraConfig, filter_set: FilterSet, projector: Projector,
                  settings: RenderSettings, progress: Progress | None = None) -> np.ndarray:
-    """Render the SL image: (H, W, C) float32 band-integrated radiance, W/(mm^2 sr)."""
+    """Render the SL image: (H, W, C) float32 band-integrated radiance, W/(mm^2 sr).
+
+    ``settings.illumination`` "sl+white" renders the two lights as two passes and adds them (the
+    white light needs the broad-light form of diffusion-mode materials, see ``material_dicts``).
+    """
     if not mi.variant():
         raise RuntimeError("no Mitsuba variant is set: call slsim.backend.select_variant() first")
     progress = progress or (lambda fraction, message: None)
+    if settings.illumination == "sl+white":
+        sl = render_image(scene, camera, filter_set, projector, replace(settings, illumination="sl"),
+                          lambda fraction, message: progress(0.5 * fraction, f"SL: {message}"))
+        white = render_image(scene, camera, filter_set, projector,
+                             replace(settings, illumination="white", seed=(settings.seed + 7777) % 2**31),
+                             lambda fraction, message: progress(0.5 + 0.5 * fraction, f"white light: {message}"))
+        return sl + white
     if settings.spectral_sampling == "film":
         mscene, keep = build_scene(scene, projector, settings, _film_sensor(camera, filter_set, settings))
         progress(0.0, "rendering (film wavelength sampling)")

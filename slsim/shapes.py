@@ -295,6 +295,49 @@ def checkerboard_pose(*, index: int, n_poses: int = 8, squares=(10, 7), square_m
                      f"{hfov_deg} deg field of view at {depth:.0f} mm (pose {i})")
 
 
+def checkerboard_field_pose(*, index: int, n_poses: int = 8, squares=(10, 7), square_mm: float = 5.0,
+                            depth_range_mm=(90.0, 120.0), max_tilt_deg: float = 30.0, hfov_deg: float = 60.0,
+                            aspect: float = 0.75) -> dict:
+    """Pose ``index`` of ``n_poses`` that push the board towards the edges of the field of view.
+
+    The spot-carrying poses of :func:`checkerboard_pose` all lie on the projector's side of the image,
+    which constrains the camera's principal point and distortion poorly; these poses (white-light
+    images for the camera calibration) put the board in direction i x 360 / n_poses deg from the
+    image centre, as far out as it fits (squares plus one square of margin), tilted by 15 deg away from
+    or 30 deg towards the camera (alternating) about the axis perpendicular to that direction, at depths
+    spread over
+    ``depth_range_mm``. Returns {"center_mm", "normal", "rotation_deg"} as :func:`checkerboard_pose`.
+    """
+    n = _count(n_poses, "n_poses", 1)
+    i = _count(index, "index", 0)
+    if i >= n:
+        raise ValueError(f"index: expected 0 <= index < n_poses ({n}), got {index!r}")
+    near, far = _positive_vector(depth_range_mm, "depth_range_mm", 2)
+    cols, rows, side = _checkerboard_layout(squares, square_mm, 0.0, 0.5)
+    direction = 2 * np.pi * (i + 0.5) / n
+    tilt = np.radians(_non_negative(max_tilt_deg, "max_tilt_deg")) * (0.5 if i % 2 == 0 else 1.0)
+    # lean the board about the axis perpendicular to its offset: the 15 deg poses turn away from the
+    # camera, the 30 deg poses towards it (seen nearly face-on), for a spread of view angles
+    lean = 1.0 if i % 2 == 0 else -1.0
+    normal = np.array([lean * np.sin(tilt) * np.cos(direction), lean * np.sin(tilt) * np.sin(direction),
+                       -np.cos(tilt)])
+    depth = near + (far - near) * (i / (n - 1) if n > 1 else 0.5)
+    rotation = 5.0 if i % 2 == 0 else -5.0
+    e1, e2, _ = surface_frame(normal, rotation).T
+    half = np.array([cols / 2 + 1, rows / 2 + 1]) * side
+    outline = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * half
+    limits = np.tan(np.radians(_positive(hfov_deg, "hfov_deg")) / 2) * np.array([1.0, _positive(aspect, "aspect")])
+    for reach in np.linspace(1.0, 0.0, 200):
+        centre = np.array([reach * limits[0] * depth * np.cos(direction),
+                           reach * limits[1] * depth * np.sin(direction), depth])
+        corners = centre + outline[:, :1] * e1 + outline[:, 1:] * e2
+        if np.all(corners[:, 2] > 0) and np.all(np.abs(corners[:, :2] / corners[:, 2:]) <= limits):
+            return {"center_mm": [float(v) for v in centre], "normal": [float(v) for v in normal],
+                    "rotation_deg": rotation}
+    raise ValueError(f"square_mm: a {cols} x {rows} board of {side} mm squares does not fit the "
+                     f"{hfov_deg} deg field of view at {depth:.0f} mm (field pose {i})")
+
+
 # --- tissue surfaces -------------------------------------------------------------------------------
 
 def heart_phantom(*, center_mm=(25.0, 0.0, 100.0), size_mm: float = 90.0, axis_angle_deg: float = 40.0,

@@ -82,3 +82,22 @@ def test_diffusion_and_none_modes_carry_the_same_energy(variant, projector, ms8)
             "material": {"preset": "bowel_mucosa_porcine", "subsurface": mode}}]}, source="test")
         sums[mode] = render_image(scene, camera, ms8, projector, RenderSettings(spp=4)).sum(axis=(0, 1))
     np.testing.assert_allclose(sums["diffusion"], sums["none"], rtol=0.03)
+
+
+def test_under_white_light_diffusion_tissue_is_its_lambertian_albedo(variant, projector):
+    # a broad light integrates the radial profile out: the diffusion material renders as `none`
+    from slsim.camera import CameraConfig
+    from slsim.filters import load_filter_set
+    from slsim.render import render_image
+    from slsim.scene import scene_from_dict
+    from slsim.settings import RenderSettings
+
+    images = {}
+    for mode in ("none", "diffusion"):
+        scene = scene_from_dict({"name": "slab", "shape": [{
+            "type": "plane", "center_mm": [0.0, 0.0, 100.0], "normal": [0.0, 0.0, -1.0], "size_mm": [300.0, 300.0],
+            "material": {"preset": "liver", "subsurface": mode}}]}, source="test")
+        images[mode] = render_image(scene, CameraConfig(width_px=64, height_px=48), load_filter_set("rgb"), projector,
+                                    RenderSettings(spp=2, illumination="white"))
+    assert images["none"].max() > 0
+    np.testing.assert_array_equal(images["diffusion"], images["none"])

@@ -131,6 +131,8 @@ def test_damaged_fibres_and_config_errors():
     ref = Projector()
     assert p.fibre_power_w[5] == 0.0
     assert p.fibre_power_w[6] == pytest.approx(0.5 * ref.fibre_power_w[6])
+    # a broken fibre keeps its band (the spectrum's shape), so its truth row stays finite
+    np.testing.assert_array_equal(p.bandwidth_nm, ref.bandwidth_nm)
     with pytest.raises(ConfigError, match="projector.damaged_fibres"):
         ProjectorConfig(damaged_fibres=((200, 0.0),))
     with pytest.raises(ConfigError, match="projector.lens_focal_mm"):

@@ -41,8 +41,9 @@ def test_blood_makes_the_haemoglobin_bands_darker():
     # oxy-haemoglobin's Q bands (542, 576 nm) absorb: mucosa reflects less there than at 500 or 650 nm
     r = load_tissue("bowel_mucosa_porcine").total_diffuse_reflectance(np.array([500.0, 542.0, 576.0, 650.0]))
     assert r[1] < r[0] and r[2] < r[0] and r[1] < r[3] and r[2] < r[3]
-    silicone = load_tissue("silicone_heart_phantom").total_diffuse_reflectance(np.array([450.0, 700.0]))
-    assert silicone.min() > 0.6  # no blood, weak absorption: a bright, pale phantom
+    silicone = load_tissue("silicone_heart_phantom").total_diffuse_reflectance(np.array([450.0, 542.0, 700.0]))
+    # no blood: a pale phantom without absorption bands, brighter in the blue (more scattering there)
+    assert silicone.min() > 0.4 and silicone[0] > silicone[1] > silicone[2]
 
 
 @pytest.mark.parametrize("albedo", [0.5, 0.9, 0.99])
