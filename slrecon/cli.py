@@ -2,12 +2,16 @@
 
     slrecon decode FRAME_DIR [--method ncut|fast] --out DIR [--filters CURVES.csv|BANDS.toml|rgb|ms8]
                    [--calib FILE.json] [--plane-z-mm 100] [--image image_dn|image] [--no-figure] [--force]
+    slrecon decode IMAGE.{png,tif,tiff,npy,npz} --filters ... --calib FILE.json --out DIR [--black-level DN] ...
 
 Reads the frame's ``image_dn`` when present (else ``image``), the filter set named by the frame
 record (``record.filter_set.spec``: rgb, ms8 or a recorded file) unless ``--filters`` is given, and
-the frame's calibration unless ``--calib`` is given. Writes DIR/spots.csv, DIR/decode.json (with the
-paper's detection and identification metrics when the frame has truth) and DIR/decode.png,
-atomically. Bad input prints one line ``slrecon: error: <file>: <field>: ...`` and exits with 2.
+the frame's calibration unless ``--calib`` is given. A bare image file (slrecon.io.read_image: a
+16-bit PNG/TIFF, a multi-page TIFF of one page per channel, an (H, W, C) .npy or a one-array .npz)
+records neither, so it needs ``--filters`` and ``--calib``; ``--black-level`` is subtracted from it
+(default 0; a frame records its own). Writes DIR/spots.csv, DIR/decode.json (with the paper's
+detection and identification metrics when the frame has truth) and DIR/decode.png, atomically.
+Bad input prints one line ``slrecon: error: <file>: <field>: ...`` and exits with 2.
 
     slrecon calibrate TARGET... --out CALIB.json [--board COLSxROWS --square-mm S [--hollow-fraction H]]
                    [--truth-correspondences]
@@ -49,7 +53,7 @@ from slrecon.calibrate import (CalibrationInputError, CameraCalibrationOptions, 
 from slrecon.decode import METHOD_ALIASES, DecodeError, decode_frame, write_outputs
 from slrecon.filters import FilterError, resolve_filter_set
 from slrecon.geometry import CalibrationError, load_calibration, save_calibration
-from slrecon.io import FrameReadError, read_frame
+from slrecon.io import IMAGE_SUFFIXES, FrameReadError, read_frame, read_image
 from slrecon.reconstruct import ReconstructOptions, reconstruct_frame, write_reconstruction
 
 __all__ = ["main", "build_parser"]
@@ -64,8 +68,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="slrecon", description="Decode structured-light frames (spot segmentation and identification), "
                                            "calibrate the camera and projector, reconstruct 3-D points.")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    d = sub.add_parser("decode", help="decode one frame directory")
-    d.add_argument("frame", type=Path, help="frame directory (frame.json + arrays.npz, as written by slsim render)")
+    d = sub.add_parser("decode", help="decode one frame directory or image file")
+    d.add_argument("frame", type=Path, metavar="FRAME_OR_IMAGE",
+                   help="frame directory (frame.json + arrays.npz, as written by slsim render) or an image file "
+                        f"({', '.join(IMAGE_SUFFIXES)}; needs --filters and --calib)")
     d.add_argument("--method", choices=("ncut", "fast", "ncut_components"), default="ncut",
                    help="segmentation: ncut (the paper's normalized cut) or fast (watershed); default ncut")
     d.add_argument("--out", type=Path, required=True, help="output directory (replaced atomically)")
@@ -73,6 +79,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="filter curves: CSV (wavelength_nm + one column per channel), TOML band list, rgb or ms8 "
                         "(default: the frame record's filter set)")
     d.add_argument("--calib", type=Path, default=None, help="calibration JSON (default: the frame's calibration)")
+    d.add_argument("--black-level", type=float, default=None, metavar="DN",
+                   help="sensor offset subtracted from an image file, in its units (default 0)")
     d.add_argument("--plane-z-mm", type=float, default=100.0, help="reference plane depth, mm (default 100)")
     d.add_argument("--image", choices=("image_dn", "image"), default="image_dn",
                    help="which array to decode: image_dn (the camera's, when present) or image (noise-free)")
@@ -82,8 +90,8 @@ def build_parser() -> argparse.ArgumentParser:
     methods = ("ncut", "fast", "ncut_components")
     c = sub.add_parser("calibrate", help="calibrate camera and projector from checkerboard poses")
     c.add_argument("targets", type=Path, nargs="+", metavar="TARGET",
-                   help="one board pose each: a frame directory with a white-light image (arrays white_image_dn or white_image) "
-                        "and its SL image, or a directory with white/ and sl/ frame directories")
+                   help="one board pose each: a frame directory with a white-light image (arrays white_image_dn or "
+                        "white_image) and its SL image, or a directory with white/ and sl/ frame directories")
     c.add_argument("--out", type=Path, required=True, help="calibration file to write (JSON)")
     c.add_argument("--board", default=None, metavar="COLSxROWS",
                    help="inner corners of the checkerboard, e.g. 9x6 (default: the frames' target record)")
@@ -134,9 +142,18 @@ def _fmt(x: float) -> str:
 def _decode(args) -> str:
     if not args.plane_z_mm > 0:
         raise ValueError(f"--plane-z-mm: expected a positive depth, got {args.plane_z_mm}")
-    fd = read_frame(args.frame, prefer=args.image)
     filters = resolve_filter_set(args.filters) if args.filters else None
     calibration = load_calibration(args.calib) if args.calib else None
+    if args.frame.suffix.lower() in IMAGE_SUFFIXES and not args.frame.is_dir():
+        missing = [opt for opt, value in (("--filters", filters), ("--calib", calibration)) if value is None]
+        if missing:
+            raise ValueError(f"{args.frame}: an image file records no filter set or calibration: pass "
+                             f"{' and '.join(missing)}")
+        fd = read_image(args.frame, filters, black_level_dn=args.black_level or 0.0)
+    elif args.black_level is not None:
+        raise ValueError(f"--black-level: only for an image file ({args.frame} is a frame, which records its own)")
+    else:
+        fd = read_frame(args.frame, prefer=args.image)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # recorded in decode.json instead
         res = decode_frame(fd, method=METHOD_ALIASES[args.method], filters=filters, calibration=calibration,

@@ -8,12 +8,26 @@ and ``decode.png`` atomically (a temporary directory renamed into place).
 
 Per spot (after segmentation):
 
-* colour: the unit vector of the spot's summed channel values, each channel multiplied by
-  ``channel_scale`` (1 / its exposure time: a filter wheel exposes every band separately);
-* colour_sigma: its angular standard error, sqrt(sum_p |x_p,perp|^2) / |sum_p x_p| over the spot's
-  pixels x_p (x_perp: the part of a pixel's channel vector orthogonal to the spot colour, whose
-  sum is what noise adds to the colour's direction): a model-free estimate, shot and read noise
-  included;
+* colour: the unit vector of the spot's own light, each channel multiplied by ``channel_scale``
+  (1 / its exposure time: a filter wheel exposes every band separately): its segment's summed
+  channel values minus the background and minus the halos of its neighbours
+  (slrecon.preprocess.spot_halos; ``halo=False``: the plain segment sum, as the paper). On tissue
+  with subsurface scattering every spot spreads into a halo that reaches the next spots' segments,
+  and a dim spot's colour is then mostly its bright neighbours' (other wavelengths; an 8-band spot
+  lights 1-2 bands, so a little of another colour turns it far): on the 8-band heart phantom the
+  segment sums were 18.6 deg from the true fibre's colour at the 90th percentile, its own light
+  4.5 deg (clean frames unchanged, 0.5 deg);
+* colour_sigma: its angular uncertainty, the hypot of the noise part sqrt(sum_p |x_p,perp|^2) /
+  |sum_p x_p| over the spot's pixels x_p (x_perp: the part of a pixel's channel vector orthogonal
+  to the segment's colour, whose sum is what noise adds to the colour's direction: a model-free
+  estimate, shot and read noise included) and the halo model's error, ``HALO_MODEL_ERROR`` x
+  |halo| / |own light| (``halo_fraction``): the removed halo is uncertain by that fraction of
+  itself. 0.8: the angle of the own light to the true fibre's colour, divided by the halo fraction,
+  has its 90th percentile at 0.4 (heart phantom), 0.5-0.7 (polyp), 1.0-1.6 (liver, bowel lumen),
+  and 0.8 puts every detected spot of 14 such frames (8-band and RGB) within identify's
+  ``max_colour_sigma`` = 4 sigma (0.5 left 1 % of the bowel lumen's spots outside and 4 of its
+  106 unidentified). A dim spot buried in bright neighbours' halos thus keeps little colour
+  weight, and identification places it by its neighbours;
 * wavelength: ``WavelengthLUT`` estimate from the filter curves (nm, with its uncertainty).
 
 Noise level for the segmentation: slrecon.segment estimates the pixel noise from neighbouring-pixel
@@ -45,13 +59,16 @@ from slrecon.geometry import Calibration
 from slrecon.identify import STAGES, Identification, IdentifyOptions, identify
 from slrecon.io import FrameData, calibration_from_meta, read_frame, write_dir_atomic
 from slrecon.metrics import DecodeMetrics, DetectionMatch, countable_fibres, decode_metrics
-from slrecon.preprocess import colour_vectors, remove_specular
+from slrecon.preprocess import colour_vectors, remove_specular, spot_halos
 from slrecon.reference import DEFAULT_PLANE_Z_MM, ReferencePattern
 from slrecon.segment import segment
 from slrecon.wavelength import WavelengthLUT
 
 __all__ = ["DecodeResult", "decode_image", "decode_frame", "write_outputs", "plot_decode", "METHOD_ALIASES",
            "DecodeError"]
+
+#: relative error of the modelled halo light (module docstring: colour_sigma)
+HALO_MODEL_ERROR = 0.8
 
 #: command-line method names -> slrecon.segment methods ("fast" is the watershed)
 METHOD_ALIASES = {"ncut": "ncut", "fast": "watershed", "watershed": "watershed", "ncut_components": "ncut_components"}
@@ -81,6 +98,7 @@ class DecodeResult:
     match: DetectionMatch | None = None
     info: dict = field(default_factory=dict)
     display: np.ndarray | None = None  # (H, W, C) channel-scaled image for the figure
+    halo_fraction: np.ndarray | None = None  # (N,) |neighbours' halo| / |own light| (None: halo=False)
 
     @property
     def n_spots(self) -> int:
@@ -105,6 +123,14 @@ def _spot_colours(image, labels, n, scale):
     return col, sigma
 
 
+def _halo_info(halo_fraction) -> dict:
+    """decode.json summary of the halo model: median and 90th percentile of the halo fractions."""
+    if halo_fraction is None or not len(halo_fraction):
+        return {"halo_fraction_median": None, "halo_fraction_p90": None}
+    return {"halo_fraction_median": float(np.median(halo_fraction)),
+            "halo_fraction_p90": float(np.quantile(halo_fraction, 0.9))}
+
+
 def _effective_noise_k(img: np.ndarray, noise_k: float = 5.0, real_k: float = 4.0) -> float:
     """``noise_k`` corrected for correlated noise (module docstring)."""
     from slrecon.preprocess import _blur
@@ -123,12 +149,13 @@ def _effective_noise_k(img: np.ndarray, noise_k: float = 5.0, real_k: float = 4.
 def decode_image(image: np.ndarray, reference: ReferencePattern, *, channel_scale=None, method: str = "ncut",
                  filters: FilterCurves | None = None, identify_options: IdentifyOptions | None = None,
                  specular: bool = True, min_area_px: int = 12, min_area_fraction: float = 0.1,
-                 segment_options: dict | None = None) -> DecodeResult:
+                 segment_options: dict | None = None, halo: bool = True) -> DecodeResult:
     """Decode one image (H, W, C) float (linear; black level removed) against ``reference``.
 
     channel_scale : (C,) per-channel factors before colours are taken (default ones).
     method : "ncut", "fast" (= "watershed") or "ncut_components". filters : for the wavelength
     estimate (None: wavelengths NaN). specular : run the paper's highlight removal first.
+    halo : take colours from the spots' own light, the neighbours' halos removed (module docstring).
     """
     image = np.asarray(image)
     if image.ndim != 3:
@@ -170,6 +197,13 @@ def decode_image(image: np.ndarray, reference: ReferencePattern, *, channel_scal
     n = int(keep.sum())
     uv = seg.centroids_px[keep]
     col, sig = _spot_colours(img, labels, n, scale)
+    scaled = img * scale.astype(np.float32)[None, None, :]
+    halo_fraction = None
+    if halo and n >= 2:
+        halos = spot_halos(scaled, labels, uv)
+        col = colour_vectors(halos.own)
+        halo_fraction = halos.halo_fraction
+        sig = np.minimum(np.hypot(sig, HALO_MODEL_ERROR * halo_fraction), np.pi / 2)
     if filters is not None and n:
         lut = WavelengthLUT.from_filter_set(filters.transmission, filters.wavelength_nm)
         with warnings.catch_warnings():
@@ -187,8 +221,8 @@ def decode_image(image: np.ndarray, reference: ReferencePattern, *, channel_scal
                         channels=tuple(f"c{i}" for i in range(C)), timings_s=timings, dropped_small=dropped,
                         info={"segment_method": seg_method, "segment_warnings": seg_warnings,
                               "segment_noise_k": float(options["noise_k"]),
-                              "n_maxima": int(seg.n_maxima)},
-                        display=img * scale.astype(np.float32)[None, None, :])
+                              "n_maxima": int(seg.n_maxima), **_halo_info(halo_fraction)},
+                        display=scaled, halo_fraction=halo_fraction)
 
 
 def decode_frame(frame, *, method: str = "ncut", filters: FilterCurves | None = None,
@@ -245,14 +279,16 @@ def _spots_csv(res: DecodeResult) -> str:
     w = csv.writer(buf, lineterminator="\n")
     ident = res.identification
     head = ["spot", "u_px", "v_px", "area_px", "intensity"] + [f"colour_{c}" for c in res.channels] + \
-        ["colour_sigma_rad", "wavelength_nm", "wavelength_unc_nm", "fibre_id", "confidence", "stage"]
+        ["colour_sigma_rad", "halo_fraction", "wavelength_nm", "wavelength_unc_nm", "fibre_id", "confidence",
+         "stage"]
     if res.match is not None:
         head.append("truth_fibre_id")
     w.writerow(head)
     for i in range(res.n_spots):
         row = [i, f"{res.centroids_px[i, 0]:.4f}", f"{res.centroids_px[i, 1]:.4f}", int(res.area_px[i]),
                f"{res.intensity[i]:.6g}"] + [f"{v:.6f}" for v in res.colour[i]] + \
-              [f"{res.colour_sigma[i]:.6g}", f"{res.wavelength_nm[i]:.3f}", f"{res.wavelength_unc_nm[i]:.3f}",
+              [f"{res.colour_sigma[i]:.6g}", "" if res.halo_fraction is None else f"{res.halo_fraction[i]:.4g}",
+               f"{res.wavelength_nm[i]:.3f}", f"{res.wavelength_unc_nm[i]:.3f}",
                int(ident.fibre_id[i]), f"{ident.confidence[i]:.4f}", STAGES[int(ident.stage[i])]]
         if res.match is not None:
             row.append(int(res.match.truth_fibre[i]))  # truth rows are fibre ids (-1: no true spot)

@@ -1,4 +1,6 @@
-"""Reading slsim frame directories with numpy and json only (no slsim import), and atomic output.
+"""The decoder's input, slsim frame directories and bare image files, read with numpy, json and
+OpenCV; atomic output. From slsim only ``slsim.frame`` (no renderer): the format's name and
+version and the one atomic directory writer.
 
 A frame directory holds ``frame.json`` (channels, calibration, record) and ``arrays.npz`` (see
 slsim/frame.py for the format). What a decoder receives is ``image_dn`` when the frame has a
@@ -13,24 +15,46 @@ sensor (the demosaiced RGB or the band stack, uint16 DN) and the noise-free ``im
   band separately, so raw DN ratios are not colour ratios), ones without ``exposure_s``;
 * ``truth``: the per-fibre truth columns (``spot_*``), the label image and the noise-free image,
   when present (slsim frames always have them; a real image does not).
+
+``read_frame`` does not go through ``slsim.frame.load_frame``: that one needs a complete slsim
+frame (depth, normals, every truth column, all loaded), while a decoder needs the image and, when
+there, the truth; frames assembled from real captures have no depth or normals.
+
+``read_image`` reads a bare image file a user brings (no frame.json: the filter set says what its
+channels are, the calibration comes separately) as a ``FrameData`` without record or truth:
+
+* ``.npy``: one (H, W, C) or (H, W) array; ``.npz``: an archive of exactly one such array;
+* ``.png``, ``.tif``, ``.tiff``: read by OpenCV as stored (``IMREAD_UNCHANGED``: 8/16-bit or
+  float); one page of 1, 3 or 4 channels, or a multi-page TIFF of single-channel pages, one per
+  channel (OpenCV reads at most 4 samples per pixel: save a larger band stack that way or as .npy).
+
+Channels are in the filter set's band order, with one exception: a 3/4-channel PNG/TIFF stores
+R, G, B(, A), which OpenCV returns as B, G, R(, A); for a filter set whose channels are named
+red/green/blue (``rgb``: blue, green, red) they are taken by name, for any other the file's own
+sample order (R, G, B, A) is the band order.
 """
 from __future__ import annotations
 
 import json
 import os
 import tempfile
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
+from slrecon.filters import FilterCurves
 from slrecon.geometry import Calibration, CalibrationError
-from slsim.frame import write_dir_atomic  # the one atomic directory writer (no Mitsuba)
+from slsim.frame import FRAME_FORMAT, FRAME_VERSION, write_dir_atomic
 
-__all__ = ["FrameData", "FrameReadError", "read_frame", "calibration_from_meta", "write_dir_atomic",
-           "write_file_atomic"]
+__all__ = ["FrameData", "FrameReadError", "read_frame", "read_image", "IMAGE_SUFFIXES", "calibration_from_meta",
+           "write_dir_atomic", "write_file_atomic"]
 
-FRAME_FORMAT = "slsim-frame"
+#: file name suffixes ``read_image`` reads (lower case)
+IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".npy", ".npz")
+_CV2_COLOUR_ORDER = ("blue", "green", "red")  # OpenCV's order of a colour file's samples
 
 
 class FrameReadError(ValueError):
@@ -43,8 +67,8 @@ class FrameData:
     image: np.ndarray
     channel_scale: np.ndarray
     channels: tuple[str, ...]
-    source: str                       # "image_dn" or "image"
-    meta: dict                        # frame.json
+    source: str                       # "image_dn" or "image"; "file" (read_image)
+    meta: dict                        # frame.json ({} for a bare image)
     truth: dict | None                # {"spots": {col: (F,)}, "label": (H, W), "image": (H, W, C)} or None
 
     @property
@@ -79,6 +103,9 @@ def read_frame(path, *, prefer: str = "image_dn", with_truth: bool = True) -> Fr
     if not isinstance(meta, dict) or meta.get("format") != FRAME_FORMAT:
         got = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
         raise FrameReadError(f"{meta_path}: format: expected {FRAME_FORMAT!r}, got {got!r}")
+    if meta.get("format_version") != FRAME_VERSION:
+        raise FrameReadError(f"{meta_path}: format_version: expected {FRAME_VERSION}, "
+                             f"got {meta.get('format_version')!r}")
     channels = meta.get("channels")
     if not isinstance(channels, list) or not channels:
         raise FrameReadError(f"{meta_path}: channels: expected a non-empty list of channel names")
@@ -122,6 +149,75 @@ def read_frame(path, *, prefer: str = "image_dn", with_truth: bool = True) -> Fr
                      "label": arrays["label"], "image": arrays["image"] if "image" in files else None}
     return FrameData(path=path, image=image, channel_scale=scale, channels=tuple(channels), source=key, meta=meta,
                      truth=truth)
+
+
+def _load_array(path: Path) -> np.ndarray:
+    """The one array of a .npy file or .npz archive."""
+    try:
+        data = np.load(path, allow_pickle=False)
+        if isinstance(data, np.ndarray):
+            return data
+        with data:
+            if len(data.files) == 1:
+                return data[data.files[0]]
+            names = data.files
+    except (OSError, EOFError, ValueError, zipfile.BadZipFile) as exc:
+        raise FrameReadError(f"{path}: not a readable {path.suffix} file ({exc})") from None
+    raise FrameReadError(f"{path}: expected an archive of one image array, got {len(names)} ({', '.join(names[:8])})")
+
+
+def _load_cv2(path: Path) -> tuple[np.ndarray, bool]:
+    """(pages stacked (H, W, C) or one page, True if that page is a 3/4-channel OpenCV colour image)."""
+    logging = cv2.utils.logging
+    level = logging.getLogLevel()
+    logging.setLogLevel(logging.LOG_LEVEL_SILENT)  # OpenCV's own log lines would break the one-line error
+    try:
+        ok, pages = cv2.imreadmulti(str(path), flags=cv2.IMREAD_UNCHANGED)
+    finally:
+        logging.setLogLevel(level)
+    if not ok or not pages:
+        raise FrameReadError(f"{path}: cannot read it as an image (OpenCV reads PNG and TIFF of 1, 3 or 4 samples "
+                             f"per pixel; save a band stack as a multi-page TIFF, one page per channel, or .npy)")
+    if len(pages) == 1:
+        return pages[0], pages[0].ndim == 3 and pages[0].shape[2] in (3, 4)
+    if any(p.ndim != 2 or p.shape != pages[0].shape or p.dtype != pages[0].dtype for p in pages):
+        raise FrameReadError(f"{path}: a multi-page image must have one single-channel page per channel, all of "
+                             f"one size and type; got {len(pages)} pages of shapes {sorted({p.shape for p in pages})}")
+    return np.stack(pages, axis=2), False
+
+
+def read_image(path, filters: FilterCurves, *, black_level_dn: float = 0.0) -> FrameData:
+    """A bare image file (module docstring) as the decoder's input: image (H, W, C) float32 in
+    ``filters``' band order, minus ``black_level_dn`` (the sensor's offset, in the file's units);
+    channel_scale ones (one exposure); no calibration, record or truth."""
+    path = Path(path)
+    if not np.isfinite(black_level_dn):
+        raise FrameReadError(f"{path}: black level: expected a finite number of DN, got {black_level_dn}")
+    if not path.is_file():
+        raise FrameReadError(f"{path}: not found (expected an image file: {', '.join(IMAGE_SUFFIXES)})")
+    suffix = path.suffix.lower()
+    if suffix not in IMAGE_SUFFIXES:
+        raise FrameReadError(f"{path}: unknown image type {path.suffix!r} (expected {', '.join(IMAGE_SUFFIXES)})")
+    if suffix in (".npy", ".npz"):
+        raw, colour = _load_array(path), False
+    else:
+        raw, colour = _load_cv2(path)
+    if not (np.issubdtype(raw.dtype, np.integer) or np.issubdtype(raw.dtype, np.floating)):  # bool is neither
+        raise FrameReadError(f"{path}: dtype {raw.dtype}: expected integer or floating-point pixels")
+    if raw.ndim == 2:
+        raw = raw[..., None]
+    if raw.ndim != 3 or min(raw.shape) < 1:
+        raise FrameReadError(f"{path}: expected an image of shape (H, W, C) or (H, W), got {raw.shape}")
+    names = filters.names
+    if raw.shape[2] != len(names):
+        raise FrameReadError(f"{path}: has {raw.shape[2]} channels but the filter set {filters.source} has "
+                             f"{len(names)} ({', '.join(names)})")
+    if colour:
+        named = sorted(names) == sorted(_CV2_COLOUR_ORDER)
+        raw = raw[..., [_CV2_COLOUR_ORDER.index(n) for n in names] if named else [2, 1, 0, 3][:len(names)]]
+    image = raw.astype(np.float32) - np.float32(black_level_dn)
+    return FrameData(path=path, image=image, channel_scale=np.ones(len(names)), channels=tuple(names), source="file",
+                     meta={}, truth=None)
 
 
 def write_file_atomic(path, text: str) -> Path:

@@ -6,6 +6,14 @@ interpolation to replace the intensities of pixels in the highlighted areas with
 surrounding areas; Gaussian filtering (sigma = 1, kernel size 7x7) to smooth the images. Finally
 the colour vectors of all the pixels are calculated using the pre-processed images."
 
+Beyond the paper, ``spot_halos`` (after segmentation) separates each spot's own light from its
+neighbours' halos: on tissue, subsurface scattering spreads every spot's light over its
+neighbours' segments, and the decoder takes colours from the spots' own light (slrecon.decode).
+A first model of the whole spot profile (cores and tails, fitted jointly to all pixels around the
+spots) was dropped: the cores' shapes vary with depth and incidence, their misfit went into the
+tails at the lattice distances, and it "corrected" clean frames (8-band plane: 90th-percentile
+colour error 0.5 -> 6.3 deg); the kernel fitted to the gaps alone leaves them at 0.5 deg.
+
 Conventions (the whole of ``slrecon``):
 
 * An image is a numpy array of shape (H, W, C), floating point (float32 or float64), linear in
@@ -16,13 +24,16 @@ Conventions (the whole of ``slrecon``):
 from __future__ import annotations
 
 import warnings
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
+import scipy.sparse as sp
 from scipy import ndimage as ndi
+from scipy.spatial import cKDTree
 
-__all__ = ["check_image", "remove_specular", "smooth", "colour_vectors", "spectral_angle",
-           "DEFAULT_WHITE_ANGLE_RAD", "DEFAULT_HIGHLIGHT_PERCENTILE"]
+__all__ = ["check_image", "remove_specular", "smooth", "colour_vectors", "spectral_angle", "spot_halos", "SpotHalos",
+           "DEFAULT_WHITE_ANGLE_RAD", "DEFAULT_HIGHLIGHT_PERCENTILE", "HALO_INNER_SPACINGS", "HALO_REACH_SPACINGS"]
 
 #: Highlights must be brighter (channel sum) than this percentile of the image (see remove_specular).
 DEFAULT_HIGHLIGHT_PERCENTILE = 99.9
@@ -220,3 +231,208 @@ def remove_specular(image: np.ndarray, *, threshold: float | None = None, dilati
                       "returned unchanged", RuntimeWarning, stacklevel=2)
         return finite.copy(), np.zeros_like(mask)
     return _fill_from_surroundings(finite, mask), mask
+
+
+# --- neighbours' halos (subsurface scattering) -------------------------------------------------------
+
+#: Halo model defaults, in units of the median spot spacing s (the distance to the nearest spot):
+#: the crosstalk kernel is fitted on [HALO_INNER_SPACINGS s, HALO_REACH_SPACINGS s].
+HALO_INNER_SPACINGS = 0.45
+HALO_REACH_SPACINGS = 2.0
+
+
+@dataclass(frozen=True, eq=False)
+class SpotHalos:
+    """Each spot's own light and its neighbours' halo light over its segment (``spot_halos``).
+
+    own : (N, C) the spot's summed light over its segment pixels, background and the neighbours'
+        halos removed (image units x px). halo : (N, C) the neighbours' modelled light over the same
+        pixels. segment_sum : (N, C) the segment's summed light minus the background (own + halo).
+    background : (C,) per-channel background level (image units).
+    radii_px : (B + 1,) knots of the crosstalk kernel, px. kernel : (C, B + 1) tau_c at the knots,
+        1 / px^2 (the fraction of a spot's own light that one pixel at that distance receives);
+        0 at the last knot and beyond. spacing_px : the median nearest-neighbour distance of the
+        centres. n_gap_px : the gap samples (blocks) the kernel was fitted to (0: no model, halo 0).
+    """
+
+    own: np.ndarray
+    halo: np.ndarray
+    segment_sum: np.ndarray
+    background: np.ndarray
+    radii_px: np.ndarray
+    kernel: np.ndarray
+    spacing_px: float
+    n_gap_px: int
+
+    @property
+    def halo_fraction(self) -> np.ndarray:
+        """(N,) |halo| / |own|: the neighbours' light relative to the spot's own (inf: no own light)."""
+        own = np.linalg.norm(self.own, axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(own > 0, np.linalg.norm(self.halo, axis=1) / own, np.inf)
+
+
+def _hat_weights(d: np.ndarray, knots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Linear interpolation on equally spaced ``knots`` (B + 1,): (left knot index (M,) in 0..B-1,
+    weight of the right knot (M,) in [0, 1]); distances outside the knots are clamped to them."""
+    x = np.clip((d - knots[0]) / (knots[1] - knots[0]), 0.0, len(knots) - 1.0)
+    b = np.minimum(x.astype(np.int64), len(knots) - 2)
+    return b, x - b
+
+
+def _robust_lstsq(D: np.ndarray, y: np.ndarray, passes: int = 2) -> np.ndarray:
+    """Least squares D x = y, refitted without the rows whose residual exceeds 3 x 1.4826 MAD."""
+    w = np.ones(len(y))
+    x = np.zeros(D.shape[1])
+    for _ in range(passes):
+        Dw = D * w[:, None]
+        A = Dw.T @ D
+        A += np.eye(len(A)) * max(1e-12 * np.trace(A) / len(A), 1e-300)
+        x = np.linalg.solve(A, Dw.T @ y)
+        res = np.abs(y - D @ x)
+        w = (res <= 3.0 * 1.4826 * np.median(res) + 1e-300).astype(np.float64)
+    return x
+
+
+def spot_halos(image: np.ndarray, labels: np.ndarray, centres_px, *, inner_spacings: float = HALO_INNER_SPACINGS,
+               reach_spacings: float = HALO_REACH_SPACINGS, n_knots: int = 8, n_rounds: int = 3,
+               block_px: int = 4) -> SpotHalos:
+    """Separate each spot's own light from its neighbours' halos (subsurface scattering).
+
+    image : (H, W, C) float (channel-scaled: the units colours are taken in). labels : (H, W) int
+    segment labels 1..N (0 background). centres_px : (N, 2) (u, v) spot centroids.
+
+    Model: spot k's light in channel c at a distance r >= r0 from its centre is P_kc tau_c(r), with
+    P_kc its own light summed over its segment and tau_c a radial crosstalk kernel, one per channel
+    and the same for all spots: piecewise linear on ``n_knots`` equal intervals of [r0, R],
+    r0 = ``inner_spacings`` s, R = ``reach_spacings`` s (s the median spot spacing), 0 beyond R.
+    The image is cut into block_px x block_px blocks (their means): the background of each channel
+    is the median of the far blocks (nearest spot centre >= R; 0 when there are fewer than
+    4 x n_knots of them: the pattern fills the image, black level assumed removed). The kernel is
+    fitted by least squares to the gap blocks (nearest spot centre between r0 and R: they receive
+    the spots' tails only, so the fit is blind to the cores' shapes, which vary with depth and
+    incidence), each fit repeated once without the blocks whose residual exceeds 3 MADs
+    (undetected spots, highlight remains). Rounds alternate: tau from the gaps given P, then
+    P = segment sum - halo, starting from P = segment sum; the halo of spot j is the sum over its
+    pixels x and the other spots k of P_k tau(max(|x - x_k|, r0)). On a frame without subsurface
+    scattering the gaps are dark, tau ~ 0 and ``own`` = the segment sums. Fewer than 2 spots, or
+    fewer gap blocks than 4 x n_knots: no model (halo 0, background 0).
+    """
+    image = _finite(check_image(image), where="spot_halos")
+    C = image.shape[2]
+    labels = np.asarray(labels)
+    uv = np.asarray(centres_px, dtype=np.float64).reshape(-1, 2)
+    N = len(uv)
+    B = n_knots
+    spacing = _median_spacing(uv)
+    knots = np.linspace(inner_spacings * spacing, reach_spacings * spacing, B + 1) if spacing > 0 \
+        else np.linspace(0.0, 1.0, B + 1)
+    m = labels > 0
+    owner_px = labels[m].astype(np.int64) - 1
+    pixels = image[m].astype(np.float64)
+    area = np.bincount(owner_px, minlength=N).astype(np.float64)
+    raw = np.stack([np.bincount(owner_px, pixels[:, c], minlength=N) for c in range(C)], axis=1).reshape(N, C)
+    empty = SpotHalos(own=raw, halo=np.zeros_like(raw), segment_sum=raw, background=np.zeros(C), radii_px=knots,
+                      kernel=np.zeros((C, B + 1)), spacing_px=spacing, n_gap_px=0)
+    if N < 2 or not spacing > 0:
+        return empty
+    means, nearest, rows, spots, dist = _blocks(image, uv, knots[-1], block_px)
+    far = nearest >= knots[-1]
+    background = np.median(means[far], axis=0) if far.sum() >= 4 * B else np.zeros(C)
+    is_gap = (nearest >= knots[0]) & ~far
+    n_gap = int(is_gap.sum())
+    if n_gap < 4 * B:
+        return empty
+    S = raw - area[:, None] * background
+    y_c = np.ascontiguousarray((means[is_gap] - background).T)  # (C, gaps)
+    keep = is_gap[rows]
+    gap_rows, gap_spot = (np.cumsum(is_gap) - 1)[rows[keep]], spots[keep]
+    # gap design: (block, knot) rows x spots, so that (M @ P)[(g, b), c] = sum_k P_kc phi_b(d_gk)
+    b, t = _hat_weights(dist[keep], knots)
+    inner = b + 1 < B  # the last knot (tau = 0) has no column
+    M = sp.csr_matrix((np.concatenate([1.0 - t, t[inner]]),
+                       (np.concatenate([gap_rows * B + b, (gap_rows * B + b + 1)[inner]]),
+                        np.concatenate([gap_spot, gap_spot[inner]]))), shape=(n_gap * B, N))
+    pj, pk, Q = _segment_kernel_sums(labels, uv, knots)
+    P = S.copy()
+    tau = np.zeros((C, B))
+    halo = np.zeros_like(S)
+    for _ in range(n_rounds):
+        D = np.ascontiguousarray((M @ P).reshape(n_gap, B, C).transpose(2, 0, 1))  # (C, gaps, B)
+        tau = np.stack([_robust_lstsq(D[c], y_c[c]) for c in range(C)])
+        contrib = (Q @ tau.T) * P[pk]  # (pairs, C)
+        halo = np.stack([np.bincount(pj, contrib[:, c], minlength=N) for c in range(C)], axis=1)
+        P = S - halo
+    return SpotHalos(own=P, halo=halo, segment_sum=S, background=background, radii_px=knots,
+                     kernel=np.concatenate([tau, np.zeros((C, 1))], axis=1), spacing_px=spacing, n_gap_px=n_gap)
+
+
+def _median_spacing(uv: np.ndarray) -> float:
+    """Median distance of each centre to its nearest other centre, px (0 with fewer than 2)."""
+    if len(uv) < 2:
+        return 0.0
+    d, _ = cKDTree(uv).query(uv, 2)
+    return float(np.median(d[:, 1]))
+
+
+def _blocks(image, uv, reach_px, block):
+    """The image in block x block means (G, C) (row-major, the last partial row/column dropped),
+    each block's distance to its nearest spot centre (G,) (inf beyond ``reach_px`` + a block), and
+    every (block (E,), spot (E,), distance px (E,)) pair closer than ``reach_px``."""
+    H, W, C = image.shape
+    nv, nu = H // block, W // block
+    tiles = image[:nv * block, :nu * block].reshape(nv, block, nu, block, C)
+    means = tiles.sum(axis=1).sum(axis=2).astype(np.float64) / block**2  # (two sums: 4x faster than mean)
+    centre = (block - 1) / 2.0
+    n = int(np.ceil(reach_px / block)) + 1
+    nearest = np.full((nv, nu), np.inf)
+    rows, spots, dists = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)], [np.zeros(0)]
+    for k, (u, v) in enumerate(uv):
+        bu, bv = int(u // block), int(v // block)
+        i0, i1, j0, j1 = max(bu - n, 0), min(bu + n + 1, nu), max(bv - n, 0), min(bv + n + 1, nv)
+        if i0 >= i1 or j0 >= j1:
+            continue
+        jj, ii = np.mgrid[j0:j1, i0:i1]
+        d = np.hypot(ii * block + centre - u, jj * block + centre - v)
+        np.minimum(nearest[j0:j1, i0:i1], d, out=nearest[j0:j1, i0:i1])
+        near = d < reach_px
+        rows.append((jj * nu + ii)[near])
+        spots.append(np.full(int(near.sum()), k, dtype=np.int64))
+        dists.append(d[near])
+    return (means.reshape(-1, C), nearest.ravel(), np.concatenate(rows), np.concatenate(spots),
+            np.concatenate(dists))
+
+
+def _segment_kernel_sums(labels, uv, knots):
+    """For every pair (segment j, other spot k) within reach: the sums over j's pixels x of the hat
+    functions at max(|x - x_k|, r0). Returns (j (P,), k (P,), sums (P, B)). labels : 1..N."""
+    H, W = labels.shape
+    R = knots[-1]
+    B = len(knots) - 1
+    n = len(uv)
+    reach = int(np.ceil(R))
+    pj, pk, sums = [], [], []
+    for k, (u, v) in enumerate(uv):
+        i0, i1 = max(int(np.floor(u - reach)), 0), min(int(np.ceil(u + reach)) + 1, W)
+        j0, j1 = max(int(np.floor(v - reach)), 0), min(int(np.ceil(v + reach)) + 1, H)
+        if i0 >= i1 or j0 >= j1:
+            continue
+        win = labels[j0:j1, i0:i1]
+        jj, ii = np.nonzero((win > 0) & (win != k + 1))
+        if jj.size == 0:
+            continue
+        d = np.hypot(ii + i0 - u, jj + j0 - v)
+        near = d < R
+        if not near.any():
+            continue
+        owner = win[jj[near], ii[near]].astype(np.int64) - 1
+        b, t = _hat_weights(d[near], knots)  # clamped to r0 below it
+        acc = (np.bincount(owner * (B + 1) + b, 1.0 - t, minlength=n * (B + 1)) +
+               np.bincount(owner * (B + 1) + b + 1, t, minlength=n * (B + 1))).reshape(n, B + 1)
+        seg = np.flatnonzero(acc.any(axis=1))
+        pj.append(seg)
+        pk.append(np.full(len(seg), k, dtype=np.int64))
+        sums.append(acc[seg, :B])
+    if not pj:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, B))
+    return np.concatenate(pj), np.concatenate(pk), np.concatenate(sums)

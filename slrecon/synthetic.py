@@ -1,9 +1,10 @@
 """Synthetic spot images with known truth, for tests and benchmarks of the decoder.
 
 Not a physical model (that is slsim's job): spots are radially symmetric profiles of known centre,
-colour and brightness on a flat background, optionally with Gaussian noise. The colour of a spot
-of wavelength lambda is the response of a Gaussian filter set to a delta at lambda, as a
-narrowband fibre spot would give.
+colour and brightness on a flat background, optionally with Gaussian noise, and optionally with a
+halo: an exponential tail of the spot's colour, the look of subsurface scattering in tissue (its
+length may differ per spot, as it does with wavelength). The colour of a spot of wavelength lambda
+is the response of a Gaussian filter set to a delta at lambda, as a narrowband fibre spot would give.
 """
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["gaussian_filter_set", "narrowband_colours", "render_spots", "hex_centres", "SpotFrame",
-           "synthetic_frame", "MS8_CENTRES_NM"]
+           "synthetic_frame", "MS8_CENTRES_NM", "HALO_CUTOFF_LENGTHS"]
 
 #: Band centres of the 8-band camera model (as slsim's spectra/ms8_filters.toml), nm; FWHM 50 nm.
 MS8_CENTRES_NM = tuple(range(440, 721, 40))
@@ -38,33 +39,46 @@ def _profile(rho: np.ndarray, kind: str) -> np.ndarray:
     raise ValueError(f"render_spots: profile must be 'biweight' or 'gaussian', got {kind!r}")
 
 
+#: A halo is rendered out to this many decay lengths (its value there: e^-8 = 3e-4 of its peak).
+HALO_CUTOFF_LENGTHS = 8.0
+
+
 def render_spots(shape, centres_px, colours, *, radius_px: float = 6.0, amplitude=1.0,
                  profile: str = "biweight", background=0.0, noise_sigma: float = 0.0,
-                 rng: np.random.Generator | None = None) -> np.ndarray:
+                 rng: np.random.Generator | None = None, halo_peak: float = 0.0,
+                 halo_length_px=10.0) -> np.ndarray:
     """Render spots into an (H, W, C) float32 image, sampling the profile at pixel centres.
 
     shape : (H, W). centres_px : (N, 2) (u, v), OpenCV convention (pixel (j, i) has its centre at
     u = i, v = j). colours : (N, C) channel vector of each spot (scaled by ``amplitude``, scalar or
     (N,)). radius_px : support radius (biweight) or 2 sigma (gaussian), pixels. background : scalar
     or (C,) added everywhere. noise_sigma : standard deviation of additive Gaussian noise (needs
-    ``rng`` for reproducibility; default generator seeded 0). Overlapping spots add up.
+    ``rng`` for reproducibility; default generator seeded 0). halo_peak : a halo
+    halo_peak x exp(-r / halo_length_px) (r px from the centre; length scalar or (N,)) is added to
+    each spot's profile, same colour and amplitude, cut at ``HALO_CUTOFF_LENGTHS`` lengths.
+    Overlapping spots add up.
     """
     h, w = shape
     centres = np.asarray(centres_px, dtype=np.float64).reshape(-1, 2)
     colours = np.asarray(colours, dtype=np.float64)
     colours = colours.reshape(len(centres), colours.shape[-1] if colours.ndim else 1)
     amp = np.broadcast_to(np.asarray(amplitude, dtype=np.float64), (len(centres),))
+    halo_len = np.broadcast_to(np.asarray(halo_length_px, dtype=np.float64), (len(centres),))
     n_ch = colours.shape[1]
     image = np.zeros((h, w, n_ch), dtype=np.float64)
-    reach = radius_px * (1.5 if profile == "gaussian" else 1.0)
-    for (u, v), col, a in zip(centres, colours, amp):
+    core_reach = radius_px * (1.5 if profile == "gaussian" else 1.0)
+    for (u, v), col, a, length in zip(centres, colours, amp, halo_len, strict=True):
+        reach = max(core_reach, HALO_CUTOFF_LENGTHS * length) if halo_peak > 0 else core_reach
         i0, i1 = max(int(np.floor(u - reach)), 0), min(int(np.ceil(u + reach)) + 1, w)
         j0, j1 = max(int(np.floor(v - reach)), 0), min(int(np.ceil(v + reach)) + 1, h)
         if i0 >= i1 or j0 >= j1:
             continue
         jj, ii = np.mgrid[j0:j1, i0:i1]
-        rho = np.hypot(ii - u, jj - v) / radius_px
-        image[j0:j1, i0:i1] += a * _profile(rho, profile)[:, :, None] * col[None, None, :]
+        r = np.hypot(ii - u, jj - v)
+        spot = _profile(r / radius_px, profile)
+        if halo_peak > 0:
+            spot = spot + np.where(r <= HALO_CUTOFF_LENGTHS * length, halo_peak * np.exp(-r / length), 0.0)
+        image[j0:j1, i0:i1] += a * spot[:, :, None] * col[None, None, :]
     image += np.asarray(background, dtype=np.float64)
     if noise_sigma > 0:
         rng = np.random.default_rng(0) if rng is None else rng
