@@ -59,7 +59,7 @@ from slrecon.geometry import Calibration
 from slrecon.identify import STAGES, Identification, IdentifyOptions, identify
 from slrecon.io import FrameData, calibration_from_meta, read_frame, write_dir_atomic
 from slrecon.metrics import DecodeMetrics, DetectionMatch, countable_fibres, decode_metrics
-from slrecon.preprocess import colour_vectors, remove_specular, spot_halos
+from slrecon.preprocess import _finite, colour_vectors, remove_specular, spot_halos
 from slrecon.reference import DEFAULT_PLANE_Z_MM, ReferencePattern
 from slrecon.segment import segment
 from slrecon.wavelength import WavelengthLUT
@@ -154,7 +154,8 @@ def decode_image(image: np.ndarray, reference: ReferencePattern, *, channel_scal
 
     channel_scale : (C,) per-channel factors before colours are taken (default ones).
     method : "ncut", "fast" (= "watershed") or "ncut_components". filters : for the wavelength
-    estimate (None: wavelengths NaN). specular : run the paper's highlight removal first.
+    estimate (None: wavelengths NaN). specular : run the paper's highlight removal first (for C >= 3:
+    with one or two channels every bright pixel looks white). NaN/inf pixels count as 0 (a warning).
     halo : take colours from the spots' own light, the neighbours' halos removed (module docstring).
     """
     image = np.asarray(image)
@@ -169,11 +170,19 @@ def decode_image(image: np.ndarray, reference: ReferencePattern, *, channel_scal
         seg_method = METHOD_ALIASES[method]
     except KeyError:
         raise DecodeError(f"method: expected one of {', '.join(METHOD_ALIASES)}, got {method!r}") from None
-    scale = np.ones(C) if channel_scale is None else np.asarray(channel_scale, dtype=np.float64).reshape(C)
-    img = image.astype(np.float32, copy=False)
+    if image.dtype == np.bool_ or not np.issubdtype(image.dtype, np.integer) and not np.issubdtype(
+            image.dtype, np.floating):
+        raise DecodeError(f"image: expected real numbers (an integer or floating-point dtype), got dtype {image.dtype}")
+    if channel_scale is None:
+        scale = np.ones(C)
+    else:
+        scale = np.asarray(channel_scale, dtype=np.float64).ravel()
+        if scale.size != C or not np.all(np.isfinite(scale) & (scale > 0)):
+            raise DecodeError(f"channel_scale: expected {C} finite values > 0 (one per channel), got {scale.tolist()}")
+    img = _finite(image.astype(np.float32, copy=False), where="decode_image")
     timings = {}
     t0 = time.perf_counter()
-    if specular:
+    if specular and C >= 3:  # with fewer channels colour cannot tell a highlight from a spot
         img, _ = remove_specular(img)
     t1 = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:

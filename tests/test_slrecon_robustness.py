@@ -9,7 +9,7 @@ nothing is found. Invalid inputs (channel count vs the reference/filter set, wro
 that is not a real number) raise a DecodeError/ValueError that names the problem.
 
 Examples are derandomized (the same every run) and no example database is written. Known defects
-of slrecon are the strict xfail tests at the end (each names the fix).
+of slrecon are the strict xfail tests at the end (each names the fix; four found here are fixed).
 """
 from __future__ import annotations
 
@@ -257,15 +257,9 @@ def test_segment_and_preprocess_refuse_non_float_dtypes(dtype):
             fn(image)
 
 
-# --- known defects (strict xfail: each passes once fixed) ---------------------------------------------
-
-def _known_defect(reason: str):
-    return pytest.mark.xfail(strict=True, raises=AssertionError, reason=reason)
+# --- defects the properties above found, now fixed: dtype, channel_scale, NaN without specular removal, one channel
 
 
-@_known_defect("decode.py decode_image: image.astype(np.float32) accepts any dtype: a complex image loses its "
-               "imaginary part (only a ComplexWarning), bool and object images are decoded; fix: refuse dtypes that "
-               "are not real numbers (bool, complex, object) with a DecodeError naming the dtype, before converting")
 @pytest.mark.parametrize("dtype", [np.bool_, np.complex64, object])
 def test_decode_image_refuses_non_numeric_dtypes(dtype):
     image = render_spots((32, 48), [[20.0, 16.0]], [[1.0, 0.5, 0.2]], radius_px=4).astype(dtype)
@@ -279,19 +273,12 @@ def test_decode_image_refuses_non_numeric_dtypes(dtype):
     assert error is not None and "dtype" in str(error)
 
 
-@_known_defect("decode.py decode_image: np.asarray(channel_scale).reshape(C) raises numpy's 'cannot reshape array "
-               "of size 2 into shape (3,)'; fix: check its size (and that it is finite and > 0) and raise "
-               "DecodeError('channel_scale: expected C values, got ...')")
 def test_channel_scale_of_the_wrong_length_is_named():
     with pytest.raises(ValueError) as exc:
         decode_image(np.zeros((24, 32, 3), np.float32), _setup(3)[1], channel_scale=[1.0, 2.0])
     assert "channel_scale" in str(exc.value)
 
 
-@_known_defect("decode.py decode_image(specular=False) keeps NaN/inf in img: _spot_colours sums them (with "
-               "halo=False a spot touching one NaN pixel gets a zero colour; with the halo model its colour_sigma "
-               "is NaN, which identify reads as 0) and _effective_noise_k sees a NaN noise; fix: "
-               "img = preprocess._finite(img, where='decode_image') right after the astype")
 @pytest.mark.parametrize("halo", [True, False])
 def test_nan_pixels_count_as_zero_without_specular_removal(halo):
     image = Case("probe", (96, 96, 3), "float32", seed=3, clip=False, non_finite=False).image.copy()
@@ -303,14 +290,16 @@ def test_nan_pixels_count_as_zero_without_specular_removal(halo):
     np.testing.assert_allclose(a.colour_sigma, b.colour_sigma, rtol=1e-4)
 
 
-@_known_defect("preprocess.py remove_specular: a 1-channel colour is always white (angle 0 to the ones vector), so "
-               "every pixel in the top 0.1 % is a highlight: a spot's peak is inpainted (centroid off by ~1 px) and "
-               "a saturated spot vanishes; fix: skip the highlight step for C < 3 (in decode_image or "
-               "remove_specular), where colour cannot tell a highlight from a spot")
 def test_a_single_channel_spot_survives_specular_removal():
     image = Case("single_spot", (16, 16, 1), "float32", seed=0, clip=True, non_finite=False).image
     res, _ = _decode(image)
     assert res.n_spots == 1
+
+
+# --- known defect (strict xfail: passes once fixed) ---------------------------------------------------------
+
+def _known_defect(reason: str):
+    return pytest.mark.xfail(strict=True, raises=AssertionError, reason=reason)
 
 
 @_known_defect("segment.py find_foreground: in a saturated (flat bright) image the noise estimate is 0 and "
