@@ -28,6 +28,9 @@ bench: $(STAMP)
 	$(PY) benchmarks/sensor_cost.py
 	$(PY) benchmarks/decode_cost.py
 	$(PY) benchmarks/decode_metrics.py
+	$(PY) benchmarks/subsurface.py
+	$(PY) benchmarks/dataset_throughput.py
+	$(PY) benchmarks/gallery.py
 
 clean:
 	rm -rf $(VENV) out

@@ -95,9 +95,9 @@ def _rendered_r90_mm(scene, fibre: int, hit_mm: np.ndarray, mm_per_px: float, sp
 def spot_spread(samples: int) -> list[dict]:
     """Per preset and fibre wavelength: 90 %-energy radius and total energy of a spot, volumetric vs diffusion.
 
-    volumetric: the encircled fraction C(r) of a pencil beam measured at 5 radii around the diffusion
-    radius and at r = 1 m (``spot_energy_fraction``, reciprocal measurement), r90 where C / C(1 m) = 0.9
-    (log-linear interpolation). diffusion: the radius of its tabulated profile; its energy is the
+    volumetric: the encircled fraction C(r) of a pencil beam measured at 6 radii around the diffusion
+    radius and at 30 times it (``spot_energy_fraction``, reciprocal measurement), r90 where
+    C / C(30 r90) = 0.9 (log-linear interpolation). diffusion: the radius of its tabulated profile; its energy is the
     adding-doubling R_d it is normalised to. "rendered": r90 of the diffusion-mode spot as rendered
     on a slab (includes the beam's footprint, ~0.5 mm).
     """
@@ -114,9 +114,9 @@ def spot_spread(samples: int) -> list[dict]:
             medium = {"albedo": mu_s / (mu_a + mu_s), "anisotropy": tissue.anisotropy, "extinction_per_mm": mu_a + mu_s}
             r90_diffusion = energy_radius_mm(0.9, **medium)
             t0 = time.perf_counter()
-            radii = r90_diffusion * np.array([0.6, 0.8, 1.0, 1.25, 1.6])
+            radii = r90_diffusion * np.array([0.5, 0.75, 1.0, 1.33, 2.0, 3.0])
             fractions = np.array([spot_energy_fraction(tissue, wl, r, samples=samples, seed=5) for r in radii])
-            total = spot_energy_fraction(tissue, wl, 1000.0, samples=samples, seed=6)
+            total = spot_energy_fraction(tissue, wl, 30 * r90_diffusion, samples=samples, seed=6)
             encircled = np.maximum.accumulate(fractions / total)
             r90_volumetric = float(np.exp(np.interp(0.9, encircled, np.log(radii))))
             r_d = float(tissue.total_diffuse_reflectance(wl))
@@ -163,29 +163,35 @@ def frame_cost(spp_by_mode: dict[str, int]) -> list[dict]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer samples (a smoke run, not the quoted figures)")
+    parser.add_argument("--only", choices=("slab", "spread", "cost"), default=None,
+                        help="run one part and update it in the existing results/subsurface.json")
     args = parser.parse_args()
     variant = backend.select_variant()
     q = args.quick
-    print("1. thick-slab total diffuse reflectance: volumetric vs adding-doubling")
-    slab = slab_validation(samples=1 << (13 if q else 17))
-    print("2. one spot at a time: 90 %-energy radius and energy, volumetric vs diffusion")
-    spread = spot_spread(samples=1 << (11 if q else 14))
-    print("3. cost of a heart-phantom frame (1024 x 768, 8 bands) per mode")
-    cost = frame_cost({"none": 4, "diffusion": 4, "volumetric": 1 if q else 2})
-    by_mode = {r["mode"]: r for r in cost}
-    vol, dif = by_mode["volumetric"], by_mode["diffusion"]
-    # Monte Carlo noise falls as 1/sqrt(time): the volumetric time that would match diffusion's noise
-    matched_s = vol["time_s"] * (vol["spot_noise"] / dif["spot_noise"]) ** 2
-    speedup = matched_s / dif["time_s"]
-    print(f"   at equal spp diffusion is {vol['time_s'] / dif['time_s']:.0f}x faster; at matched noise "
-          f"({100 * dif['spot_noise']:.1f} %) volumetric would take ~{matched_s:.2g} s: {speedup:.2g}x")
-    result = {"machine": platform.platform(), "variant": variant, "quick": q, "slab": slab, "spot_spread": spread,
-              "frame_cost": cost, "volumetric_matched_noise_s": matched_s, "diffusion_speedup_matched_noise": speedup,
-              "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
-    RESULTS.mkdir(exist_ok=True)
     name = "subsurface_quick.json" if q else "subsurface.json"
+    result = json.loads((RESULTS / name).read_text()) if args.only and (RESULTS / name).is_file() else {}
+    if args.only in (None, "slab"):
+        print("1. thick-slab total diffuse reflectance: volumetric vs adding-doubling")
+        result["slab"] = slab_validation(samples=1 << (13 if q else 17))
+    if args.only in (None, "spread"):
+        print("2. one spot at a time: 90 %-energy radius and energy, volumetric vs diffusion")
+        result["spot_spread"] = spot_spread(samples=1 << (11 if q else 14))
+        plot(result["spot_spread"], RESULTS / ("subsurface_spread_quick.png" if q else "subsurface_spread.png"))
+    if args.only in (None, "cost"):
+        print("3. cost of a heart-phantom frame (1024 x 768, 8 bands) per mode")
+        cost = frame_cost({"none": 4, "diffusion": 4, "volumetric": 1 if q else 2})
+        by_mode = {r["mode"]: r for r in cost}
+        vol, dif = by_mode["volumetric"], by_mode["diffusion"]
+        # Monte Carlo noise falls as 1/sqrt(time): the volumetric time that would match diffusion's noise
+        matched_s = vol["time_s"] * (vol["spot_noise"] / dif["spot_noise"]) ** 2
+        speedup = matched_s / dif["time_s"]
+        print(f"   at equal spp diffusion is {vol['time_s'] / dif['time_s']:.0f}x faster; at matched noise "
+              f"({100 * dif['spot_noise']:.1f} %) volumetric would take ~{matched_s:.2g} s: {speedup:.2g}x")
+        result.update(frame_cost=cost, volumetric_matched_noise_s=matched_s, diffusion_speedup_matched_noise=speedup)
+    result.update(machine=platform.platform(), variant=variant, quick=q,
+                  peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+    RESULTS.mkdir(exist_ok=True)
     (RESULTS / name).write_text(json.dumps(result, indent=1))
-    plot(spread, RESULTS / ("subsurface_spread_quick.png" if q else "subsurface_spread.png"))
     print(f"wrote {RESULTS / name}")
 
 

@@ -662,35 +662,38 @@ def spot_energy_fraction(tissue: TissueOptics, wavelength_nm: float, radius_mm: 
 
     Measured the reciprocal way, which a point-like beam cannot be (a camera path must find the
     beam's 0.1 mm footprint by chance): by reciprocity, the radiance leaving the entry point along the
-    normal, under a Lambertian emitter of unit radiance covering the disc of ``radius_mm`` (laid
-    1 um above the surface), equals that fraction. A radiance meter just inside the surface looks
-    down the normal; next-event estimation to the area light does the rest.
+    normal, under a Lambertian emitter of unit radiance covering the disc of ``radius_mm`` (laid just
+    above the surface), equals that fraction. A radiance meter just inside the surface looks down the
+    normal; next-event estimation to the area light does the rest. The scene is built in units of the
+    mean free path (the medium's ``scale`` = 1 / mu_t): in millimetres, the 1e-3 mm offsets beside a
+    slab metres wide were below float32 resolution and spread the measured profile several-fold.
     """
-    mu_a, mu_s = tissue.absorption_per_mm(wavelength_nm), tissue.scattering_per_mm(wavelength_nm)
+    mu_a, mu_s = float(tissue.absorption_per_mm(wavelength_nm)), float(tissue.scattering_per_mm(wavelength_nm))
+    mfp_mm = 1.0 / (mu_a + mu_s)
     depth = int(np.clip(np.ceil(np.log(_VOLUMETRIC_TRUNCATION) / np.log(mu_s / (mu_a + mu_s))), 64, 200_000))
     _, medium = material_dicts(Material(tissue=tissue, subsurface="volumetric"))
+    medium["scale"] = mfp_mm  # sigma_t = 1 per unit length at this wavelength
     band = f"{wavelength_nm - 0.05:g},{wavelength_nm:g},{wavelength_nm + 0.05:g}"
-    scene = mi.load_dict({
-        "type": "scene", "integrator": {"type": "volpath", "max_depth": depth, "rr_depth": depth},
-        "tissue": medium,
-        "slab": {"type": "cube", "bsdf": {"type": "null"}, "interior": {"type": "ref", "id": "tissue"},
-                 "to_world": mi.ScalarTransform4f().translate([0, 0, -500]).scale([5000, 5000, 500])},
-        "light": {"type": "disk", "emitter": {"type": "area", "radiance": 1.0},
-                  "to_world": mi.ScalarTransform4f().translate([0, 0, 1e-3]).scale([radius_mm, radius_mm, 1])
-                  .rotate([1, 0, 0], 180)},
-        "meter": {"type": "radiancemeter", "origin": [0, 0, -1e-4], "direction": [0, 0, -1],
-                  "medium": {"type": "ref", "id": "tissue"},
-                  "film": {"type": "specfilm", "width": 1, "height": 1, "rfilter": {"type": "box"},
-                           "c0": {"type": "irregular", "wavelengths": band, "values": "1,1,1"}},
-                  "sampler": {"type": "independent", "sample_count": 1}}})
-    reading = float(np.asarray(mi.render(scene, spp=samples, seed=seed)).ravel()[0])
-    # calibration: the same meter looking at the emitter through a clear (mediumless, null) surface
-    clear = mi.load_dict({
-        "type": "scene", "integrator": {"type": "volpath", "max_depth": 4},
-        "light": {"type": "disk", "emitter": {"type": "area", "radiance": 1.0},
-                  "to_world": mi.ScalarTransform4f().translate([0, 0, 1e-3]).rotate([1, 0, 0], 180)},
-        "meter": {"type": "radiancemeter", "origin": [0, 0, -1e-4], "direction": [0, 0, 1],
-                  "film": {"type": "specfilm", "width": 1, "height": 1, "rfilter": {"type": "box"},
-                           "c0": {"type": "irregular", "wavelengths": band, "values": "1,1,1"}},
-                  "sampler": {"type": "independent", "sample_count": 1}}})
-    return reading / float(np.asarray(mi.render(clear, spp=16)).ravel()[0])
+    radius = min(radius_mm / mfp_mm, 2e3)  # a slab 5e3 mfp wide and 2e3 deep: semi-infinite to the light
+
+    def meter_scene(disc_radius: float, *, inside: bool) -> mi.Scene:
+        d = {"type": "scene", "integrator": {"type": "volpath", "max_depth": depth, "rr_depth": depth},
+             "light": {"type": "disk", "emitter": {"type": "area", "radiance": 1.0},
+                       "bsdf": {"type": "diffuse", "reflectance": 0.0},
+                       "to_world": mi.ScalarTransform4f().translate([0, 0, 1e-2]).scale([disc_radius, disc_radius, 1])
+                       .rotate([1, 0, 0], 180)},
+             "meter": {"type": "radiancemeter", "origin": [0, 0, -1e-2], "direction": [0, 0, -1 if inside else 1],
+                       "film": {"type": "specfilm", "width": 1, "height": 1, "rfilter": {"type": "box"},
+                                "c0": {"type": "irregular", "wavelengths": band, "values": "1,1,1"}},
+                       "sampler": {"type": "independent", "sample_count": 1}}}
+        if inside:
+            d["tissue"] = medium
+            d["slab"] = {"type": "cube", "bsdf": {"type": "null"}, "interior": {"type": "ref", "id": "tissue"},
+                         "to_world": mi.ScalarTransform4f().translate([0, 0, -1e3]).scale([2.5e3, 2.5e3, 1e3])}
+            d["meter"]["medium"] = {"type": "ref", "id": "tissue"}
+        return mi.load_dict(d)
+
+    reading = float(np.asarray(mi.render(meter_scene(radius, inside=True), spp=samples, seed=seed)).ravel()[0])
+    # calibration: the same meter looking up at the emitter, no slab
+    white = float(np.asarray(mi.render(meter_scene(1.0, inside=False), spp=16)).ravel()[0])
+    return reading / white

@@ -61,7 +61,7 @@ def test_volumetric_encircled_energy_matches_the_diffusion_radius(variant):
     tissue, wl = load_tissue("bowel_mucosa_porcine"), 650.0
     r90 = energy_radius_mm(0.9, **_medium(tissue, wl))
     inside = spot_energy_fraction(tissue, wl, r90, samples=1 << 13, seed=1)
-    total = spot_energy_fraction(tissue, wl, 1000.0, samples=1 << 13, seed=2)
+    total = spot_energy_fraction(tissue, wl, 30 * r90, samples=1 << 13, seed=2)
     assert inside / total == pytest.approx(0.9, abs=0.05)
     assert total == pytest.approx(float(tissue.total_diffuse_reflectance(wl)), rel=0.05)
 
@@ -101,3 +101,17 @@ def test_under_white_light_diffusion_tissue_is_its_lambertian_albedo(variant, pr
                                     RenderSettings(spp=2, illumination="white"))
     assert images["none"].max() > 0
     np.testing.assert_array_equal(images["diffusion"], images["none"])
+
+
+def test_single_scattering_limit_matches_the_closed_form():
+    # a = 0.1, isotropic: nearly all reflected light is singly scattered. Closed form: a photon
+    # scattered at depth z ~ Exp(1) escapes in direction mu = cos(theta) (uniform on (0, 1]) with
+    # probability exp(-z / mu), at radius z tan(theta). The walk's encircled energy must follow it:
+    # multiple scattering adds ~8 % of the light, further out (-0.01..-0.02), and 400k photons leave
+    # ~6600 escapes (binomial error ~0.006): 0.03 absolute allowed.
+    rng = np.random.default_rng(0)
+    z, mu = -np.log(rng.random(1_000_000)), rng.random(1_000_000)
+    weight, rho = np.exp(-z / mu), z * np.sqrt(1 - mu**2) / mu
+    walk = monte_carlo_exit_radii(0.1, 0.0, n_photons=400_000)
+    for radius in (0.25, 0.5, 1.0):
+        assert np.mean(walk < radius) == pytest.approx(np.sum(weight * (rho < radius)) / weight.sum(), abs=0.03)
