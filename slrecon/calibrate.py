@@ -17,7 +17,8 @@ nearest to all lines starts the centre, and ``scipy.optimize.least_squares`` the
 centre C and a unit direction d_f per fibre by minimising the perpendicular distances of all
 points to their rays C + t d_f. A fibre's farthest point, when farther than
 ``max_point_residual_mm`` from its ray (a misidentified spot lands about one spot spacing, ~3 mm,
-away), is dropped and the fit repeated (``max_rounds``).
+away; a spot cut by the board's ink frames shifts its centroid by a few tenths of a mm), is dropped
+and the fit repeated (``max_rounds``).
 Fibres seen on fewer than ``min_poses`` poses, or whose points spread less than ``min_span_mm``
 along the line, get no ray: they are listed in ``ProjectorCalibration.uncalibrated_fibres`` and
 in a warning, never invented.
@@ -178,14 +179,16 @@ class CameraCalibration:
 class ProjectorCalibrationOptions:
     """min_poses : fewest poses a fibre must be seen on to get a ray (2: a line needs two points; more
     give a residual that checks it). max_point_residual_mm : points farther than this from their
-    fitted ray are dropped as misidentified (a wrong fibre is ~3 mm away; board points of a correct
-    one are ~0.01-0.05 mm off), the farthest point of each fibre per round; None keeps all.
+    fitted ray are dropped (a wrong fibre is ~3 mm away; board points of a correct one are ~0.01-0.05
+    mm off, but a spot cut by an ink frame is 0.3-1 mm off), the farthest point of each fibre per
+    round; None keeps all. 0.3 mm: on slsim's rendered 16-pose set the limit 1 mm left a 0.30 mm ray
+    fit RMS and 0.057 deg median direction error, 0.3 mm gives 0.15 mm and 0.039 deg (truth: 0.020).
     max_rounds : fit / reject rounds (so up to max_rounds - 1 outliers per fibre). min_span_mm : a
     fibre's board points must spread at least this far along its ray (poses all at one distance
     leave the direction undetermined: 0.05 mm of point noise over 10 mm is 0.3 deg)."""
 
     min_poses: int = 2
-    max_point_residual_mm: float | None = 1.0
+    max_point_residual_mm: float | None = 0.3
     max_rounds: int = 4
     min_span_mm: float = 10.0
 

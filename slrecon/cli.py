@@ -16,7 +16,7 @@ Bad input prints one line ``slrecon: error: <file>: <field>: ...`` and exits wit
     slrecon calibrate TARGET... --out CALIB.json [--board COLSxROWS --square-mm S [--hollow-fraction H]]
                    [--truth-correspondences]
                    [--method ncut|fast|ncut_components] [--decode-calib FILE.json] [--filters ...]
-                   [--min-poses-per-ray 2] [--max-point-residual-mm 1.0] [--fix-k3] [--zero-tangent] [--force]
+                   [--min-poses-per-ray 2] [--max-point-residual-mm 0.3] [--fix-k3] [--zero-tangent] [--force]
 
 Each TARGET is one board pose: a frame directory with a white-light image (``white_image_dn`` or
 ``white_image`` in its arrays.npz) beside its SL image, or a directory holding ``white/`` and ``sl/``
@@ -106,8 +106,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="prior calibration the decoder identifies spots with (default: each SL frame's own)")
     c.add_argument("--filters", default=None, help="the decoder's filter curves (as for decode)")
     c.add_argument("--min-poses-per-ray", type=int, default=2, help="poses a fibre must be seen on (default 2)")
-    c.add_argument("--max-point-residual-mm", type=float, default=1.0,
-                   help="board points farther than this from their ray are outliers (default 1.0 mm)")
+    c.add_argument("--max-point-residual-mm", type=float, default=0.3,
+                   help="board points farther than this from their ray are outliers (default 0.3 mm)")
     c.add_argument("--fix-k3", action="store_true", help="hold the distortion coefficient k3 at 0")
     c.add_argument("--zero-tangent", action="store_true",
                    help="hold the tangential distortion p1, p2 at 0 (a centred lens, e.g. a rigid endoscope)")
