@@ -1,0 +1,98 @@
+"""Command line: ``slbench run SUITE.toml --out results.json [--cache DIR] [--report report.md]`` and
+``slbench compare results.json baseline.json [--tolerance metric=value ...]``.
+
+``compare`` prints what changed and exits 1 when a score dropped beyond its tolerance, 0 otherwise.
+Bad input prints one line ``slbench: error: ...`` and exits with status 2.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+from slsim.backend import BackendError
+from slsim.config import ConfigError
+from slrecon.decode import DecodeError
+from slrecon.io import FrameReadError
+
+DEFAULT_CACHE = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "slbench" / "frames"
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="slbench", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="render (or reuse), decode, reconstruct and score a suite")
+    r.add_argument("suite", type=Path, help="suite TOML file (see benchmarks/suites/)")
+    r.add_argument("--out", type=Path, required=True, help="results JSON to write")
+    r.add_argument("--cache", type=Path, default=DEFAULT_CACHE, help=f"frame cache directory (default {DEFAULT_CACHE})")
+    r.add_argument("--report", type=Path, default=None, help="also write a Markdown report (and its PNG beside it)")
+    c = sub.add_parser("compare", help="compare results with a baseline; exit 1 on a regression")
+    c.add_argument("results", type=Path)
+    c.add_argument("baseline", type=Path)
+    c.add_argument("--tolerance", action="append", default=[], metavar="METRIC=VALUE",
+                   help="per-metric tolerance, absolute (sen_i=0.02) or relative (surface_mean_mm=10%%)")
+    c.add_argument("--all", action="store_true", help="print every compared value, not only the changes")
+    rp = sub.add_parser("report", help="write the Markdown report of a results JSON")
+    rp.add_argument("results", type=Path)
+    rp.add_argument("--out", type=Path, required=True, help="report.md (its PNG is written beside it)")
+    return parser
+
+
+def _run(args) -> int:
+    from slbench.report import write_report
+    from slbench.run import run_suite
+    from slbench.suite import load_suite
+
+    suite = load_suite(args.suite)
+    results = run_suite(suite, args.cache)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = args.out.with_name(args.out.name + ".tmp")
+    tmp.write_text(json.dumps(results, indent=1) + "\n")
+    tmp.replace(args.out)
+    print(f"wrote {args.out}: {len(results['frames'])} frames in {results['timings_s']['total']:.1f} s")
+    if args.report is not None:
+        print(f"wrote {write_report(results, args.report)}")
+    return 0
+
+
+def _compare(args) -> int:
+    from slbench.compare import compare_results, format_table, load_results, regressed
+
+    overrides = {}
+    for item in args.tolerance:
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise ConfigError(f"--tolerance: expected METRIC=VALUE, got {item!r}")
+        overrides[name.strip()] = value.strip()
+    changes = compare_results(load_results(args.results), load_results(args.baseline), overrides)
+    bad = regressed(changes)
+    shown = [c for c in changes if c.status not in ("ok", "info")]
+    if args.all or shown:
+        print(format_table(changes, all_rows=args.all))
+    gated = sum(c.status != "info" for c in changes)
+    print(f"{args.results} vs {args.baseline}: {gated} gated values, {len(bad)} regressed, "
+          f"{sum(c.status == 'better' for c in changes)} improved: {'FAILED' if bad else 'OK'}")
+    return 1 if bad else 0
+
+
+def _report(args) -> int:
+    from slbench.compare import load_results
+    from slbench.report import write_report
+
+    print(f"wrote {write_report(load_results(args.results), args.out)}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(sys.argv[1:] if argv is None else list(argv))
+    try:
+        return {"run": _run, "compare": _compare, "report": _report}[args.command](args)
+    except (ConfigError, BackendError, DecodeError, FrameReadError, OSError) as exc:
+        print(f"slbench: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,144 @@
+"""Regression gate: compare a results JSON with a baseline, metric by metric.
+
+For every group (``scene/camera/decoder``) and gated metric of the baseline, the mean over frames
+of the results is compared with the baseline's. A metric where higher is better (Sen, Pre, points)
+regresses when it drops by more than its tolerance; a surface error (lower is better) when it
+grows by more than its tolerance. A tolerance is absolute ("0.01": 1 percentage point of a ratio;
+"0.02": 0.02 mm) or relative ("10%"); a list of them ("0.02,10%") allows the larger. Tolerances:
+DEFAULT_TOLERANCES, then the baseline suite's ``[tolerance]`` table, then ``--tolerance``.
+A group or metric the baseline has and the results lack (or a finite value that became NaN) is a
+regression. Timings are shown but never gated (they depend on the machine); nor are surface
+errors of a group whose baseline reconstructs fewer than MIN_SURFACE_POINTS points per frame (the
+statistics of a handful of points change with every point gained or lost).
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+from slsim.config import ConfigError
+
+__all__ = ["DEFAULT_TOLERANCES", "HIGHER_IS_BETTER", "MIN_SURFACE_POINTS", "Change", "parse_tolerance",
+           "tolerances", "compare_results", "regressed", "format_table", "load_results"]
+
+DEFAULT_TOLERANCES = {
+    "sen_d": "0.01", "pre_d": "0.01", "sen_i": "0.01", "pre_i": "0.01", "n_points": "2,5%",
+    "surface_mean_mm": "0.02,10%", "surface_std_mm": "0.02,10%", "surface_max_mm": "0.1,10%",
+    "surface_true_mean_mm": "0.02,10%", "surface_true_std_mm": "0.02,10%", "surface_true_max_mm": "0.1,10%",
+}
+HIGHER_IS_BETTER = {"sen_d", "pre_d", "sen_i", "pre_i", "n_points"}
+UNGATED = ("decode_s", "reconstruct_s")
+MIN_SURFACE_POINTS = 20
+
+
+@dataclass(frozen=True)
+class Change:
+    """One compared value: group, metric, baseline and result means, allowed change, status
+    ("ok", "better", "worse", "missing", "info")."""
+
+    group: str
+    metric: str
+    baseline: float | None
+    result: float | None
+    allowed: float | None
+    status: str
+
+    @property
+    def delta(self) -> float | None:
+        if self.baseline is None or self.result is None:
+            return None
+        return self.result - self.baseline
+
+
+def parse_tolerance(text: str, *, where: str = "--tolerance") -> list[tuple[float, bool]]:
+    """"0.01" / "10%" / "0.02,10%" -> [(value, is_relative)]; ConfigError on anything else."""
+    out = []
+    for part in str(text).split(","):
+        part = part.strip()
+        relative = part.endswith("%")
+        try:
+            value = float(part[:-1] if relative else part)
+        except ValueError:
+            raise ConfigError(f"{where}: expected a number or a percentage like 10%, got {text!r}") from None
+        if not value >= 0:
+            raise ConfigError(f"{where}: expected a tolerance >= 0, got {text!r}")
+        out.append((value / 100 if relative else value, relative))
+    return out
+
+
+def _allowed(rules: list[tuple[float, bool]], baseline: float) -> float:
+    return max(v * abs(baseline) if rel else v for v, rel in rules)
+
+
+def load_results(path: str | Path) -> dict:
+    """A results JSON written by ``slbench run``; ConfigError naming the file otherwise."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: results file not found") from None
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ConfigError(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(data, dict) or data.get("format") != "slbench-results/1" or \
+            not isinstance(data.get("aggregate"), dict):
+        raise ConfigError(f"{path}: format: expected an slbench results file (format slbench-results/1 with "
+                          f"an aggregate table)")
+    return data
+
+
+def tolerances(baseline: dict, overrides: dict[str, str] | None = None) -> dict[str, list[tuple[float, bool]]]:
+    """The gates in force: defaults, then the baseline suite's [tolerance], then ``overrides``."""
+    table = {**DEFAULT_TOLERANCES, **(baseline.get("suite", {}).get("tolerance") or {}), **(overrides or {})}
+    for name in table:
+        if name not in DEFAULT_TOLERANCES:
+            known = ", ".join(DEFAULT_TOLERANCES)
+            raise ConfigError(f"tolerance: {name}: unknown metric (expected one of: {known})")
+    return {name: parse_tolerance(v, where=f"tolerance: {name}") for name, v in table.items()}
+
+
+def _mean(agg: dict, group: str, metric: str) -> float | None:
+    v = ((agg.get(group) or {}).get(metric) or {}).get("mean")
+    return None if v is None or not math.isfinite(v) else float(v)
+
+
+def compare_results(results: dict, baseline: dict, overrides: dict[str, str] | None = None) -> list[Change]:
+    """Every (group, metric) of the baseline compared with the results (module docstring)."""
+    gates = tolerances(baseline, overrides)
+    changes = []
+    for group, metrics in baseline["aggregate"].items():
+        few_points = (_mean(baseline["aggregate"], group, "n_points") or 0.0) < MIN_SURFACE_POINTS
+        for metric in metrics:
+            b, r = _mean(baseline["aggregate"], group, metric), _mean(results["aggregate"], group, metric)
+            if metric in UNGATED or metric not in gates or (few_points and metric.startswith("surface_")):
+                changes.append(Change(group, metric, b, r, None, "info"))
+                continue
+            if b is None:
+                status, allowed = "ok", None
+            elif r is None:
+                status, allowed = "missing", None
+            else:
+                allowed = _allowed(gates[metric], b)
+                drop = (b - r) if metric in HIGHER_IS_BETTER else (r - b)
+                status = "worse" if drop > allowed + 1e-12 else ("better" if drop < -allowed else "ok")
+            changes.append(Change(group, metric, b, r, allowed, status))
+    return changes
+
+
+def _fmt(x: float | None) -> str:
+    return "-" if x is None else f"{x:.4g}"
+
+
+def format_table(changes: list[Change], *, all_rows: bool = False) -> str:
+    """A plain-text table of the changes (all rows, or only those not "ok"/"info" with all_rows False)."""
+    rows = [c for c in changes if all_rows or c.status not in ("ok", "info")]
+    head = ("group", "metric", "baseline", "result", "delta", "allowed", "status")
+    cells = [head] + [(c.group, c.metric, _fmt(c.baseline), _fmt(c.result), _fmt(c.delta), _fmt(c.allowed),
+                       c.status.upper() if c.status in ("worse", "missing") else c.status) for c in rows]
+    widths = [max(len(r[i]) for r in cells) for i in range(len(head))]
+    return "\n".join("  ".join(v.ljust(w) for v, w in zip(r, widths, strict=True)) for r in cells)
+
+
+def regressed(changes: list[Change]) -> list[Change]:
+    return [c for c in changes if c.status in ("worse", "missing")]

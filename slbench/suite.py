@@ -1,0 +1,268 @@
+"""Benchmark suites: what to render, decode and score, read from TOML (see benchmarks/suites/).
+
+A suite file::
+
+    name = "ci"
+    cameras = ["rgb", "ms8"]            # rgb, ms8, or filter set files (relative to the suite file)
+    sensor = "icx204_endoscope"         # a camera in cameras/ or a camera TOML; "none": noise-free radiance
+    exposure_ms = 10.0                  # optional; default auto-exposure
+    spp = 4
+    width_px = 320                      # optional; default the sensor camera's (1024 x 768)
+    height_px = 240
+    methods = ["fast"]                  # decoder methods (ncut, fast)
+    seeds = [0]
+    manual = true                       # also score "manual" decoding (the truth correspondences)
+    identify = { colour_floor_rad = 0.01 }   # optional slrecon.identify.IdentifyOptions fields for the decoder
+
+    [tolerance]                         # optional, slbench compare's per-metric gates (slbench.compare)
+    sen_i = 0.01
+
+    [[scene]]
+    file = "../../scenes/heart_phantom.toml"
+    name = "heart_phantom"              # optional; default the scene's own name
+    set = { "shape[0].material.preset" = "liver" }   # optional field overrides by dotted path
+    [[scene.pose]]                      # optional; default one pose, the scene as it is
+    name = "yaw10"
+    rotate_deg = [0.0, 10.0, 0.0]       # about the camera's x, y, z axes (R = Rz Ry Rx), through center_mm
+    center_mm = [25.0, 0.0, 130.0]      # optional; default the centre of the scene's bounding box
+    translate_mm = [0.0, 0.0, 0.0]      # applied after the rotation
+    set = { "rig.projector_roll_deg" = 5.0 }          # per-pose overrides
+
+Every error names the file and the field (slsim.config.ConfigError).
+"""
+from __future__ import annotations
+
+import copy
+import re
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from slsim.config import ConfigError, as_float, as_int, as_vector, check_keys
+
+__all__ = ["Pose", "SceneSpec", "Suite", "load_suite", "apply_overrides", "DECODER_METHODS"]
+
+DECODER_METHODS = ("ncut", "fast")
+_TOKEN = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)((?:\[\d+\])*)")
+
+
+@dataclass(frozen=True)
+class Pose:
+    """A rigid move of the scene's shapes (rotate_deg (3,) about the camera axes through center_mm
+    (3,) mm, None: the bounding-box centre; then translate_mm (3,)) plus dotted-path field overrides."""
+
+    name: str = "as_is"
+    rotate_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    center_mm: tuple[float, float, float] | None = None
+    translate_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    overrides: tuple[tuple[str, Any], ...] = ()
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "rotate_deg": list(self.rotate_deg),
+                "center_mm": None if self.center_mm is None else list(self.center_mm),
+                "translate_mm": list(self.translate_mm), "set": dict(self.overrides)}
+
+
+@dataclass(frozen=True)
+class SceneSpec:
+    """One scene file with its overrides and poses; ``table`` is the scene TOML with the overrides applied."""
+
+    file: Path
+    name: str
+    table: dict = field(repr=False)
+    poses: tuple[Pose, ...]
+
+
+@dataclass(frozen=True)
+class Suite:
+    name: str
+    source: Path
+    scenes: tuple[SceneSpec, ...]
+    cameras: tuple[str, ...]
+    sensor: str | None
+    exposure_ms: float | None
+    spp: int
+    width_px: int | None
+    height_px: int | None
+    methods: tuple[str, ...]
+    seeds: tuple[int, ...]
+    manual: bool = True
+    tolerance: tuple[tuple[str, str], ...] = ()
+    identify: tuple[tuple[str, Any], ...] = ()
+
+    def identify_options(self):
+        """slrecon.identify.IdentifyOptions with the suite's ``identify`` fields (None: the decoder's defaults)."""
+        from slrecon.identify import IdentifyOptions
+
+        return IdentifyOptions(**dict(self.identify)) if self.identify else None
+
+    @property
+    def n_frames(self) -> int:
+        return sum(len(s.poses) for s in self.scenes) * len(self.cameras) * len(self.seeds)
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "source": str(self.source), "cameras": list(self.cameras), "sensor": self.sensor,
+                "exposure_ms": self.exposure_ms, "spp": self.spp, "width_px": self.width_px,
+                "height_px": self.height_px, "methods": list(self.methods), "seeds": list(self.seeds),
+                "manual": self.manual, "tolerance": dict(self.tolerance), "identify": dict(self.identify),
+                "scenes": [{"file": str(s.file), "name": s.name, "poses": [p.to_dict() for p in s.poses]}
+                           for s in self.scenes]}
+
+
+def apply_overrides(table: dict, overrides, *, source: str, field: str) -> dict:
+    """A deep copy of ``table`` with each (dotted path, value) of ``overrides`` set, e.g.
+    ``shape[0].material.preset``; a missing intermediate table is created, a missing list item is an error."""
+    out = copy.deepcopy(table)
+    for path, value in overrides:
+        where = f"{source}: {field}.{path!r}"
+        parts = path.split(".")
+        node: Any = out
+        for depth, part in enumerate(parts):
+            m = _TOKEN.fullmatch(part)
+            if m is None:
+                raise ConfigError(f"{where}: expected a dotted path like shape[0].material.preset")
+            key, indices = m.group(1), [int(i) for i in re.findall(r"\d+", m.group(2))]
+            last = depth == len(parts) - 1
+            if not isinstance(node, dict):
+                raise ConfigError(f"{where}: {'.'.join(parts[:depth])} is not a table")
+            if last and not indices:
+                node[key] = copy.deepcopy(value)
+                break
+            node = node.setdefault(key, {} if not indices else [])
+            for j, i in enumerate(indices):
+                if not isinstance(node, list) or i >= len(node):
+                    raise ConfigError(f"{where}: {key}{''.join(f'[{k}]' for k in indices[:j + 1])}: no such item")
+                if last and j == len(indices) - 1:
+                    node[i] = copy.deepcopy(value)
+                else:
+                    node = node[i]
+    return out
+
+
+def _str_list(data: dict, key: str, *, source: str, allowed: tuple[str, ...] | None = None) -> tuple[str, ...]:
+    value = data[key]
+    if not isinstance(value, list) or not value or not all(isinstance(v, str) for v in value):
+        raise ConfigError(f"{source}: {key}: expected a non-empty list of strings, got {value!r}")
+    for v in value:
+        if allowed is not None and v not in allowed:
+            raise ConfigError(f"{source}: {key}: expected one of {', '.join(allowed)}, got {v!r}")
+    return tuple(value)
+
+
+def _overrides(value: Any, *, source: str, field: str) -> tuple[tuple[str, Any], ...]:
+    if not isinstance(value, dict):
+        raise ConfigError(f"{source}: {field}: expected a table of dotted path = value, got {value!r}")
+    return tuple(value.items())
+
+
+def _pose(table: dict, *, source: str, field: str) -> Pose:
+    check_keys(table, source=source, section=field, required=(),
+               optional=("name", "rotate_deg", "center_mm", "translate_mm", "set"))
+    vec = {k: as_vector(table[k], source=source, field=f"{field}.{k}", length=3)
+           for k in ("rotate_deg", "center_mm", "translate_mm") if k in table}
+    name = table.get("name", "_".join(f"{v:g}" for v in vec.get("rotate_deg", ())) or "as_is")
+    return Pose(name=str(name), overrides=_overrides(table.get("set", {}), source=source, field=f"{field}.set"), **vec)
+
+
+def _scene(table: dict, *, source: Path, field: str) -> SceneSpec:
+    from slsim.scene import scene_from_dict
+
+    src = str(source)
+    check_keys(table, source=src, section=field, required=("file",), optional=("name", "set", "pose"))
+    path = Path(str(table["file"]))
+    path = path if path.is_absolute() else (source.parent / path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{src}: {field}.file: scene file not found: {path}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{src}: {field}.file: {path}: not valid TOML ({exc})") from None
+    data = apply_overrides(data, _overrides(table.get("set", {}), source=src, field=f"{field}.set"),
+                           source=src, field=f"{field}.set")
+    poses_raw = table.get("pose", [{}])
+    if not isinstance(poses_raw, list) or not poses_raw:
+        raise ConfigError(f"{src}: {field}.pose: expected one or more [[scene.pose]] tables")
+    poses = tuple(_pose(p, source=src, field=f"{field}.pose[{i}]") for i, p in enumerate(poses_raw))
+    names = [p.name for p in poses]
+    if len(set(names)) != len(names):
+        raise ConfigError(f"{src}: {field}.pose: pose names must be unique, got {names}")
+    for i, pose in enumerate(poses):  # validate every variant now, not an hour into the run
+        scene_from_dict(apply_overrides(data, pose.overrides, source=src, field=f"{field}.pose[{i}].set"),
+                        source=f"{path} (with {src}: {field}.pose[{i}])")
+    return SceneSpec(file=path, name=str(table.get("name", data.get("name", path.stem))), table=data, poses=poses)
+
+
+def _camera(spec: str, source: Path) -> str:
+    from slsim.filters import load_filter_set
+
+    if spec in ("rgb", "ms8"):
+        return spec
+    path = Path(spec) if Path(spec).is_absolute() else source.parent / spec
+    load_filter_set(str(path))  # raises ConfigError naming the filter file
+    return str(path)
+
+
+def _identify(table: Any, source: str) -> tuple[tuple[str, Any], ...]:
+    from dataclasses import fields
+
+    from slrecon.identify import IdentifyOptions
+
+    check_keys(table, source=source, section="identify", required=(),
+               optional=tuple(f.name for f in fields(IdentifyOptions)))
+    items = tuple((k, tuple(v) if isinstance(v, list) else v) for k, v in table.items())
+    try:
+        IdentifyOptions(**dict(items))
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{source}: identify: {exc}") from None
+    return items
+
+
+def load_suite(path: str | Path) -> Suite:
+    """Read and validate a suite TOML file (module docstring)."""
+    from slsim.sensor import load_sensor
+
+    path = Path(path)
+    src = str(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{src}: suite file not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{src}: not valid TOML ({exc})") from None
+    check_keys(data, source=src, section="", required=("name", "scene", "cameras"),
+               optional=("sensor", "exposure_ms", "spp", "width_px", "height_px", "methods", "seeds", "manual",
+                         "tolerance", "identify", "description"))
+    if not isinstance(data["scene"], list) or not data["scene"]:
+        raise ConfigError(f"{src}: scene: expected one or more [[scene]] tables")
+    scenes = tuple(_scene(t, source=path, field=f"scene[{i}]") for i, t in enumerate(data["scene"]))
+    if len({s.name for s in scenes}) != len(scenes):
+        raise ConfigError(f"{src}: scene: scene names must be unique, got {[s.name for s in scenes]}")
+    sensor = data.get("sensor", "icx204_endoscope")
+    if not isinstance(sensor, str):
+        raise ConfigError(f"{src}: sensor: expected a camera name or file, got {sensor!r}")
+    sensor = None if sensor.lower() == "none" else sensor
+    if sensor is not None:
+        load_sensor(sensor)
+    exposure = data.get("exposure_ms")
+    size = {k: as_int(data[k], source=src, field=k, minimum=16) if k in data else None
+            for k in ("width_px", "height_px")}
+    seeds = data.get("seeds", [0])
+    if not isinstance(seeds, list) or not seeds:
+        raise ConfigError(f"{src}: seeds: expected a non-empty list of integers, got {seeds!r}")
+    manual = data.get("manual", True)
+    if not isinstance(manual, bool):
+        raise ConfigError(f"{src}: manual: expected true or false, got {manual!r}")
+    tolerance = data.get("tolerance", {})
+    if not isinstance(tolerance, dict):
+        raise ConfigError(f"{src}: tolerance: expected a table of metric = value, got {tolerance!r}")
+    return Suite(name=str(data["name"]), source=path, scenes=scenes, identify=_identify(data.get("identify", {}), src),
+                 cameras=tuple(_camera(c, path) for c in _str_list(data, "cameras", source=src)),
+                 sensor=sensor,
+                 exposure_ms=None if exposure is None else as_float(exposure, source=src, field="exposure_ms",
+                                                                    minimum=0, strict_min=True),
+                 spp=as_int(data.get("spp", 8), source=src, field="spp", minimum=1), **size,
+                 methods=_str_list({"methods": data.get("methods", ["ncut"])}, "methods", source=src,
+                                   allowed=DECODER_METHODS),
+                 seeds=tuple(as_int(s, source=src, field=f"seeds[{i}]", minimum=0) for i, s in enumerate(seeds)),
+                 manual=manual, tolerance=tuple((str(k), str(v)) for k, v in tolerance.items()))
