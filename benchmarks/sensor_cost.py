@@ -1,15 +1,20 @@
-"""Cost of the sensor model on a full 1024 x 768 x 8 frame: expose, electron_rate, auto_exposure.
+"""Cost of the sensor model on a full 1024 x 768 x 8 frame: the whole stage, expose, electron_rate, auto_exposure.
 
+The figure of issue 4 (<= 50 ms) is the "stage sl" row: what slsim.pipeline does for one filter-wheel
+stack, electron_rate, auto_exposure per band, then one expose with the per-band exposures.
 Frames (photo-electron rates, e-/s, float32):
   sl     127 smooth spots (sigma 4 px, each in two neighbouring bands) on a dark background,
-         auto-exposed as the pipeline does: the typical SL frame (mostly Poisson, means << 1 e-)
+         auto-exposed as the pipeline does: the typical SL frame (~97 % of the pixels under 0.01 e-,
+         where expose draws only the pixels that got electrons)
   dark   no light at the 33 ms frame time: dark current only (Poisson, means ~0.8 e-)
   dim    uniform 10 e- per pixel: the Poisson sampler's costly range
   flat   uniform half full well: the Gaussian regime
-Each row: median (and min) of --runs timed calls after one warm-up call; fixed patterns are
-cached per sensor, so their one-off cost is its own row. expose runs on sensor.THREADS threads;
-"expose sl, 1 thread" and the reference row (one pass of uniform random numbers over the frame)
-show the machine's own speed, which on a shared virtual machine varies by up to 2x.
+Each row: median (and min) wall time of --runs timed calls after one warm-up call, and the median
+CPU time of the process (all threads: less sensitive to other jobs on the machine than wall time);
+fixed patterns are cached per sensor, so their one-off cost is its own row. expose runs on
+sensor.THREADS threads; "expose sl, 1 thread" and the reference row (one pass of uniform random
+numbers over the frame) show the machine's own speed, which on a shared virtual machine varies by
+up to 2x, and by more under load: the load average before and after is recorded.
 
     .venv/bin/python benchmarks/sensor_cost.py [--runs 15] [--out benchmarks/results/sensor_cost.json]
 """
@@ -48,13 +53,16 @@ def sl_frame(rng: np.random.Generator) -> np.ndarray:
 
 
 def timed(fn, runs: int) -> dict:
+    """Wall (median, min) and process CPU (median) time of ``runs`` calls of fn after a warm-up, ms."""
     fn()
-    seconds = []
+    wall, cpu = [], []
     for _ in range(runs):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
-        seconds.append(time.perf_counter() - t0)
-    return {"median_ms": 1e3 * float(np.median(seconds)), "min_ms": 1e3 * min(seconds), "runs": runs}
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return {"median_ms": 1e3 * float(np.median(wall)), "min_ms": 1e3 * min(wall),
+            "cpu_median_ms": 1e3 * float(np.median(cpu)), "runs": runs}
 
 
 def main() -> None:
@@ -96,19 +104,18 @@ def main() -> None:
         sensor.expose(rate, cfg, sensor.auto_exposure(rate, cfg, per_channel=True), seed=0)
 
     rows.append({"name": "stage sl: electron_rate + auto_exposure per band + expose", **timed(stage, args.runs)})
-    for r in rows:
-        if r["name"].startswith(("expose", "stage")) and "thread" not in r["name"]:
-            r["meets_target"] = r["median_ms"] <= TARGET_MS
+    rows[-1]["meets_target"] = rows[-1]["median_ms"] <= TARGET_MS
+    load_after = os.getloadavg()
 
-    print(f"\n{'step, 1024 x 768 x 8':48} {'median ms':>10} {'min ms':>8}  target {TARGET_MS:.0f} ms")
+    print(f"\n{'step, 1024 x 768 x 8':58} {'median ms':>10} {'min ms':>8} {'cpu ms':>8}  target {TARGET_MS:.0f} ms")
     for r in rows:
         verdict = {True: "met", False: "NOT met"}.get(r.get("meets_target"), "")
-        print(f"{r['name']:48} {r['median_ms']:10.1f} {r['min_ms']:8.1f}  {verdict}")
-    print(f"\n{sensor.THREADS} threads; load average before {load_before[0]:.2f}")
+        print(f"{r['name']:58} {r['median_ms']:10.1f} {r['min_ms']:8.1f} {r['cpu_median_ms']:8.1f}  {verdict}")
+    print(f"\n{sensor.THREADS} threads; load average before {load_before[0]:.2f}, after {load_after[0]:.2f}")
     result = {"benchmark": "sensor_cost", "machine": f"{platform.machine()}, {platform.processor() or 'cpu'}, "
               f"{os.cpu_count()} cores", "python": platform.python_version(), "numpy": np.__version__,
               "date": time.strftime("%Y-%m-%d"), "threads": sensor.THREADS, "load_average_before": load_before[0],
-              "frame": list(SHAPE), "target_ms": TARGET_MS, "rows": rows}
+              "load_average_after": load_after[0], "frame": list(SHAPE), "target_ms": TARGET_MS, "rows": rows}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.out.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(result, indent=1))

@@ -7,13 +7,13 @@ The chain, for pixel p, channel c and exposure t (s):
     electron_rate         camera equation, pi L T / (4 N^2) x pixel area x vignetting -> e-/s per pixel
     expose                mean e- = rate (1 + PRNU_p) t + (D + DSNU_p) t;
                           e- = Poisson(mean) + N(0, sigma_d^2), clipped at the full well;
-                          DN = round(K e- + black level), clipped to the ADC's range
+                          DN = round(K e- + black level) (half up), clipped to the ADC's range
     photon_transfer       the EMVA 1288 estimates of K, sigma_d and D from flat and dark frame pairs
 
 Fixed-pattern noise (PRNU, DSNU) belongs to one physical sensor (``fpn_seed``) and is shared by all
 channels, since one sensor takes every band; temporal noise comes from each exposure's ``seed``.
 Named cameras live in ``cameras/NAME.toml``; this module reads their ``[sensor]`` table.
-No Mitsuba here: numpy only.
+No Mitsuba here: numpy (and scipy.special) only.
 """
 from __future__ import annotations
 
@@ -23,9 +23,10 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, fields
 from functools import lru_cache
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Callable, TypeVar
 
 import numpy as np
+from scipy import special
 
 from slsim import spectra
 from slsim.config import ConfigError, as_float, as_int, check_keys
@@ -42,9 +43,15 @@ BIT_DEPTHS = (8, 10, 12, 14, 16)
 POISSON_MAX_MEAN_E = 30.0            # shot noise is Poisson below this mean (e-), Gaussian (var = mean) above
 TINY_MEAN_E = 0.01                   # Poisson below: by thinning (one proposal per ~100 draws)
 INVERSION_MAX_MEAN_E = 3.0           # Poisson below: by CDF inversion; above, by Generator.poisson
-BLOCK_ELEMENTS = 1 << 19             # per noise block (whole rows): one random stream each; big enough
-                                     # that numpy calls outlast the GIL hand-over, so threads scale
+SPARSE_MAX_FRACTION = 0.25           # a block with at most this fraction of pixels not surely below
+                                     # TINY_MEAN_E: only those that got electrons are drawn (``_expose_block``;
+                                     # sparse and full draws cost the same at ~0.25, 5-30 e- pixels lit)
+BLOCK_ELEMENTS = 1 << 20             # per noise block (whole rows): one random stream each; big enough
+                                     # that numpy calls outlast the GIL hand-over, so threads scale, and
+                                     # that the ~100 numpy calls of a sparse block cost little
 THREADS = min(8, os.cpu_count() or 1)  # numpy releases the GIL, so blocks run in parallel
+PEAK_BLOCK_ELEMENTS = 1 << 16        # per auto-exposure block: small, so that few are read twice
+_T = TypeVar("_T")
 
 
 @dataclass(frozen=True)
@@ -174,10 +181,26 @@ def electron_rate(image: np.ndarray, camera: CameraConfig, sensor: SensorConfig)
     image = np.asarray(image, dtype=np.float32)
     if image.ndim not in (2, 3) or image.shape[:2] != (camera.height_px, camera.width_px):
         raise ValueError(f"image: expected shape ({camera.height_px}, {camera.width_px}[, C]), got {image.shape}")
+    factor = _rate_factor(camera, sensor, image.shape[2:])
+    rate = np.empty(image.shape, dtype=np.float32)
+    rows = _row_blocks(image.shape)
+    _each_block(len(rows), lambda i, _: np.multiply(image[rows[i]], factor[rows[i]], out=rate[rows[i]]))
+    return rate
+
+
+@lru_cache(maxsize=2)
+def _rate_factor(camera: CameraConfig, sensor: SensorConfig, channels: tuple[int, ...]) -> np.ndarray:
+    """(H, W, *channels) float32, read-only: etendue (mm^2 sr) x relative illumination, as ``electron_rate`` uses it.
+
+    Repeated over the channels once (cached), so that a frame's product has no broadcast, 2x faster.
+    """
     pixel_area_mm2 = (camera.pixel_pitch_um * 1e-3) ** 2
     etendue_mm2_sr = np.pi * sensor.optics_transmission / (4 * sensor.f_number ** 2) * pixel_area_mm2
     factor = np.asarray(camera.relative_illumination(), dtype=np.float32) * np.float32(etendue_mm2_sr)
-    return image * (factor if image.ndim == 2 else factor[..., None])
+    factor = np.ascontiguousarray(np.broadcast_to(factor.reshape(factor.shape + (1,) * len(channels)),
+                                                  factor.shape + channels))
+    factor.setflags(write=False)
+    return factor
 
 
 @lru_cache(maxsize=4)
@@ -209,10 +232,11 @@ def expose(rate_e_per_s: np.ndarray, sensor: SensorConfig, exposure_s: float | n
     Signal and dark electrons, mean = rate (1 + prnu_map) t + (dark_current + dsnu_map) t, get shot
     noise: exact Poisson where the mean is below POISSON_MAX_MEAN_E (30 e-; see ``_poisson_counts``),
     Gaussian with variance = mean above (the Poisson skewness is <= 0.18 there). Read noise
-    N(0, read_noise_e) is added, the sum clipped at the full well, and
-    DN = round(K e + black level) clipped to [0, 2^bit_depth - 1]. Temporal noise comes from
-    ``seed``, one independent random stream per block of rows (~BLOCK_ELEMENTS values), so a frame
-    depends on the seed and shape alone (not on THREADS); frames of different seeds are independent.
+    N(0, read_noise_e) is added, the sum clipped at the full well, and DN = K e + black level rounded
+    (half up) and clipped to [0, 2^bit_depth - 1]. Temporal noise comes from ``seed``, one independent
+    random stream per block of rows (~BLOCK_ELEMENTS values), so a frame depends on the seed and shape
+    alone (not on THREADS); frames of different seeds are independent. Pixels without electrons (an
+    SL frame's dark background) cost a table look-up each (``_expose_block``).
     """
     rate = np.ascontiguousarray(rate_e_per_s, dtype=np.float32)
     if rate.ndim not in (2, 3):
@@ -224,24 +248,53 @@ def expose(rate_e_per_s: np.ndarray, sensor: SensorConfig, exposure_s: float | n
     gain, dark = 1 + prnu_map, np.float32(sensor.dark_current_e_per_s) + dsnu_map  # (H, W): 1, e-/s
     if rate.ndim == 3:
         gain, dark = gain[..., None], dark[..., None]
+    t_row = np.tile(np.broadcast_to(t, rate.shape[2:]), rate.shape[1])  # (W [C],) s: one per row element
     out = np.empty(rate.shape, dtype=np.uint16)
-    block_rows = max(1, BLOCK_ELEMENTS // (rate.size // rate.shape[0]))
-    rows = [slice(r, r + block_rows) for r in range(0, rate.shape[0], block_rows)]
+    rows = _row_blocks(rate.shape)
     streams = np.random.SeedSequence(seed).spawn(len(rows))
-    workers = min(THREADS, len(rows))
 
-    def run(worker: int) -> None:  # blocks worker, worker + workers, ...: balanced over the frame
-        scratch = _Scratch()
-        for r, stream in zip(rows[worker::workers], streams[worker::workers], strict=True):
-            _expose_block(rate[r], gain[r], dark[r], t, sensor, np.random.default_rng(stream), out[r], scratch)
+    def block(i: int, scratch: _Scratch) -> None:
+        r = rows[i]
+        _expose_block(rate[r], gain[r], dark[r], t_row, sensor, np.random.default_rng(streams[i]), out[r], scratch)
 
-    with ThreadPoolExecutor(max_workers=workers) as pool:
-        list(pool.map(run, range(workers)))
+    _each_block(len(rows), block)
     return out
 
 
+def _row_blocks(shape: tuple[int, ...], elements: int = BLOCK_ELEMENTS) -> list[slice]:
+    """Row slices of an (H, ...) array of ``shape``, ~``elements`` values each (whole rows)."""
+    block_rows = max(1, elements // max(1, math.prod(shape[1:])))
+    return [slice(r, r + block_rows) for r in range(0, shape[0], block_rows)]
+
+
+def _each_block(n_blocks: int, work: Callable[[int, _Scratch], _T]) -> list[_T]:
+    """[work(i, scratch) for i in range(n_blocks)] on min(THREADS, n_blocks) threads, each with its own scratch.
+
+    A thread takes the next block when done with one, so one slowed by other jobs on the machine takes
+    fewer. Scratches are kept between calls (up to THREADS of them, in ``_IDLE_SCRATCH``; ~40 MB each
+    once a frame was drawn in full): fresh work arrays would cost page faults on every frame.
+    """
+    results: list = [None] * n_blocks
+    todo = iter(range(n_blocks))  # shared: next() on it is atomic, so each block goes to one thread
+    workers = max(1, min(THREADS, n_blocks))
+
+    def run(_: int) -> None:
+        try:
+            scratch = _IDLE_SCRATCH.pop()                     # atomic: each scratch to one thread
+        except IndexError:
+            scratch = _Scratch()
+        for i in todo:
+            results[i] = work(i, scratch)
+        if len(_IDLE_SCRATCH) < THREADS:
+            _IDLE_SCRATCH.append(scratch)
+
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        list(pool.map(run, range(workers)))
+    return results
+
+
 class _Scratch:
-    """One thread's work arrays, reused block after block: a fresh large array costs page faults."""
+    """One thread's work arrays, reused block after block and call after call: fresh ones cost page faults."""
 
     def __init__(self) -> None:
         self._arrays: dict[str, np.ndarray] = {}
@@ -254,16 +307,50 @@ class _Scratch:
         return a[:n].reshape(shape)
 
 
-def _expose_block(rate: np.ndarray, gain: np.ndarray, dark: np.ndarray, t: np.ndarray, sensor: SensorConfig,
+_IDLE_SCRATCH: list[_Scratch] = []
+
+
+def _expose_block(rate: np.ndarray, gain: np.ndarray, dark: np.ndarray, t_row: np.ndarray, sensor: SensorConfig,
                   rng: np.random.Generator, out: np.ndarray, scratch: _Scratch) -> None:
     """One block of rows of ``expose``, float32, in place in ``scratch``; writes ``out`` (uint16 DN).
 
-    ``gain`` (1 + PRNU) and ``dark`` (e-/s) are per pixel, ``t`` (s) a scalar or one per channel.
+    ``gain`` (1 + PRNU) and ``dark`` (e-/s) are per pixel, ``t_row`` (s) one per element of a row.
+    Faint pixels are those whose rate is below a bound that keeps the mean under TINY_MEAN_E for the
+    block's largest gain and dark current. Where at most SPARSE_MAX_FRACTION of the block is not faint
+    (the dark background of an auto-exposed SL frame), every pixel gets the DN of no electron
+    (``_no_electron_dn``) and only those that got electrons, the rest and the few ``_rare_counts``
+    among the faint, are drawn again: means are computed there only. Elsewhere every pixel is drawn.
     """
-    shape = rate.shape
-    mean = np.multiply(rate, gain, out=scratch("mean", shape))
-    mean += dark
-    mean *= t                                                 # mean electrons
+    rate_flat, gain_flat, dark_flat, out = rate.reshape(-1), gain.reshape(-1), dark.reshape(-1), out.reshape(-1)
+    channels = rate.size // gain.size
+
+    def mean_at(index: np.ndarray) -> np.ndarray:  # mean electrons of flat indices, as computed below
+        pixel = index // channels                             # (take: faster than fancy indexing)
+        return (rate_flat.take(index) * gain_flat.take(pixel) + dark_flat.take(pixel)) * t_row.take(
+            index - pixel * channels)
+
+    bound = (np.float32(TINY_MEAN_E) / t_row - dark.max()) / gain.max()  # (row,) e-/s
+    faint = None if bound.max() <= 0 else np.less(rate.reshape(-1, t_row.size), bound, out=scratch(
+        "faint", (rate.size // t_row.size, t_row.size), np.bool_)).reshape(-1)
+    if faint is None or rate.size - np.count_nonzero(faint) > SPARSE_MAX_FRACTION * rate.size:
+        mean = np.multiply(rate, gain, out=scratch("mean", rate.shape))
+        mean += dark
+        mean = mean.reshape(-1, t_row.size)
+        mean *= t_row                                         # mean electrons
+        out[...] = _dn(_electrons(mean.reshape(-1), sensor, rng, scratch), sensor)
+        return
+    _no_electron_dn(sensor, rng, out, scratch)
+    index, counts = _rare_counts(faint, mean_at, rng)         # the faint pixels that got electrons
+    e = counts.astype(np.float32)
+    e += np.float32(sensor.read_noise_e) * _standard_normal(e.shape, rng, scratch)
+    out[index] = _dn(e, sensor)
+    lit = np.flatnonzero(np.logical_not(faint, out=faint))
+    out[lit] = _dn(_electrons(mean_at(lit), sensor, rng, scratch), sensor)
+
+
+def _electrons(mean: np.ndarray, sensor: SensorConfig, rng: np.random.Generator, scratch: _Scratch) -> np.ndarray:
+    """Mean electrons (float32, contiguous) -> electrons with shot and read noise, float32 (in ``scratch``)."""
+    shape = mean.shape
     poisson = np.less(mean, POISSON_MAX_MEAN_E, out=scratch("poisson", shape, np.bool_))
     z = _standard_normal(shape, rng, scratch)
     read = np.float32(sensor.read_noise_e)
@@ -277,12 +364,64 @@ def _expose_block(rate: np.ndarray, gain: np.ndarray, dark: np.ndarray, t: np.nd
         counts = _poisson_counts(mean, poisson, rng, scratch)
         z *= read
         np.add(counts, z, out=e, where=poisson)
+    return e
+
+
+def _dn(e: np.ndarray, sensor: SensorConfig) -> np.ndarray:
+    """Electrons (float32, overwritten) -> K e + black level + 1/2 clipped to [0, saturation_dn + 1/2], float32.
+
+    Its cast to uint16 (truncation) is the DN: K e + black level rounded half up, clipped at the
+    full well or the ADC's range. Rounding is monotonic, so clipping DN at saturation_dn is clipping
+    e- at the full well.
+    """
     e *= np.float32(sensor.system_gain_dn_per_e)
-    e += np.float32(sensor.black_level_dn)
-    np.rint(e, out=e)
-    # rounding is monotonic, so clipping DN at round(K full_well + black) is clipping e- at the full well
-    np.clip(e, 0, sensor.saturation_dn, out=e)
-    out[...] = e
+    e += np.float32(sensor.black_level_dn + 0.5)
+    return np.clip(e, 0, np.float32(sensor.saturation_dn + 0.5), out=e)
+
+
+@lru_cache(maxsize=4)
+def _no_electron_table(sensor: SensorConfig) -> tuple[np.ndarray, int, np.ndarray]:
+    """Inversion table of the DN of a pixel without electrons: (table (2^16,) uint16, sentinel, thresholds (n,) uint64).
+
+    That DN is K N(0, read_noise_e^2) + black level, rounded half up and clipped to [0, saturation_dn]:
+    for a uniform 32-bit integer u, DN = #{k : thresholds[k] <= u}, thresholds[k] = round(2^32 P(DN <= k)),
+    exact to 2^-32 in probability. ``table[u >> 16]`` is that DN where all 2^16 values of u with
+    those high bits give the same DN, and ``sentinel`` (a value no such entry has) where they do not
+    (one entry per threshold at most: ~40 of the 65536 for the default sensor).
+    """
+    k = np.arange(int(sensor.saturation_dn) + 1)
+    scale = sensor.system_gain_dn_per_e * sensor.read_noise_e   # DN rms
+    if scale > 0:
+        cdf = special.ndtr((k + 0.5 - sensor.black_level_dn) / scale)
+    else:
+        cdf = (k >= math.floor(sensor.black_level_dn + 0.5)).astype(np.float64)
+    cdf[-1] = 1.0                                             # clipped at saturation_dn
+    thresholds = np.rint(cdf * 2.0 ** 32).astype(np.uint64)
+    high = np.arange(1 << 16, dtype=np.uint64) << np.uint64(16)
+    first, last = (np.searchsorted(thresholds, u, side="right") for u in (high, high + np.uint64(0xFFFF)))
+    determinate = first == last
+    sentinel = int(np.flatnonzero(np.bincount(first[determinate], minlength=1 << 16) == 0)[0])
+    return np.where(determinate, first, sentinel).astype(np.uint16), sentinel, thresholds
+
+
+def _no_electron_dn(sensor: SensorConfig, rng: np.random.Generator, out: np.ndarray, scratch: _Scratch) -> None:
+    """Writes the DN of pixels without electrons (read noise, black level, ADC) to ``out`` (uint16, 1-D).
+
+    16 random bits per pixel index ``_no_electron_table``; the few that hit an entry straddling a
+    threshold get 16 more bits and are inverted by ``np.searchsorted``.
+    """
+    table, sentinel, thresholds = _no_electron_table(sensor)
+    high = rng.bit_generator.random_raw(-(-out.size // 4)).view(np.uint16)[:out.size]
+    step = 1 << 15                                            # np.take wants intp: cast a chunk at a time
+    for start in range(0, out.size, step):
+        chunk = slice(start, start + step)
+        index = scratch("index", high[chunk].shape, np.intp)
+        np.copyto(index, high[chunk])
+        np.take(table, index, out=out[chunk], mode="clip")
+    straddling = np.flatnonzero(np.equal(out, sentinel, out=scratch("straddling", out.shape, np.bool_)))
+    u = (high[straddling].astype(np.uint64) << np.uint64(16)) + rng.integers(0, 1 << 16, straddling.size,
+                                                                          dtype=np.uint64)
+    out[straddling] = np.searchsorted(thresholds, u, side="right")
 
 
 def _standard_normal(shape: tuple[int, ...], rng: np.random.Generator, scratch: _Scratch) -> np.ndarray:
@@ -318,7 +457,7 @@ def _poisson_counts(mean: np.ndarray, poisson: np.ndarray, rng: np.random.Genera
     flat_counts = counts.reshape(-1)
     tiny = np.less(mean, TINY_MEAN_E, out=scratch("tiny", shape, np.bool_))
     if tiny.any():
-        index, rare = _rare_counts(flat, tiny.reshape(-1), rng)
+        index, rare = _rare_counts(tiny.reshape(-1), flat.__getitem__, rng)
         flat_counts[index] = rare
     inverted = np.less(mean, INVERSION_MAX_MEAN_E, out=scratch("inverted", shape, np.bool_))
     moderate = np.count_nonzero(poisson) - np.count_nonzero(inverted)
@@ -335,19 +474,26 @@ def _poisson_counts(mean: np.ndarray, poisson: np.ndarray, rng: np.random.Genera
     return counts
 
 
-def _rare_counts(mean: np.ndarray, where: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Poisson draws of flat ``mean`` where ``where`` (means < TINY_MEAN_E): (indices, counts) of those > 0.
+def _rare_counts(where: np.ndarray, mean_at: Callable[[np.ndarray], np.ndarray],
+                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Poisson draws where ``where`` (flat, bool; means < TINY_MEAN_E): (flat indices, counts) of those > 0.
 
+    ``mean_at(indices)``: the means there (float32), asked for at the ~1 % of ``where`` proposed only.
     Thinning: every index is proposed with probability q = 1 - exp(-TINY_MEAN_E), the largest
-    P(X > 0) among them (a binomial number of distinct indices), and a proposal kept with
-    probability P(X > 0) / q: each index is kept with probability P(X > 0), independently. A kept
-    draw's count is 1 + Poisson(mean - t), t the first event of the Poisson process on [0, mean]
-    given one (CDF (1 - e^-t) / (1 - e^-mean), inverted): exact, at ~0.3 ns per draw.
+    P(X > 0) among them (independently: geometric gaps between proposals, so they come sorted and
+    ``mean_at`` reads memory in order), and a proposal kept with probability P(X > 0) / q: each
+    index is kept with probability P(X > 0), independently. A kept draw's count is
+    1 + Poisson(mean - t), t the first event of the Poisson process on [0, mean] given one
+    (CDF (1 - e^-t) / (1 - e^-mean), inverted): exact, at ~0.3 ns per draw.
     """
     q = -math.expm1(-TINY_MEAN_E)
-    proposed = rng.choice(mean.size, size=rng.binomial(mean.size, q), replace=False)
+    expected = where.size * q
+    proposed = np.cumsum(rng.geometric(q, size=int(expected + 6 * math.sqrt(expected)) + 16)) - 1
+    while proposed[-1] < where.size - 1:                      # rarely: more gaps, until past the end
+        proposed = np.concatenate([proposed, proposed[-1] + np.cumsum(rng.geometric(q, size=proposed.size))])
+    proposed = proposed[:np.searchsorted(proposed, where.size)]
     proposed = proposed[where[proposed]]
-    lam = mean[proposed].astype(np.float64)
+    lam = mean_at(proposed).astype(np.float64)
     hit = -np.expm1(-lam)                                     # P(X > 0)
     kept = rng.random(proposed.size) * q < hit
     index, lam, hit = proposed[kept], lam[kept], hit[kept]
@@ -416,22 +562,56 @@ def auto_exposure(rate_e_per_s: np.ndarray, sensor: SensorConfig, *, target_frac
     """
     if not 0 < target_fraction <= 1:
         raise ValueError(f"target_fraction: expected a number in (0, 1], got {target_fraction}")
-    rate = np.asarray(rate_e_per_s, dtype=np.float32)
+    rate = np.ascontiguousarray(rate_e_per_s, dtype=np.float32)
     if per_channel and rate.ndim != 3:
         raise ValueError(f"per_channel: expected an (H, W, C) rate, got shape {rate.shape}")
-    x = rate if rate.ndim == 3 else rate[..., None]
-    n_channels = x.shape[2]
-    # per-channel maxima of the neighbour minima: reduce over rows first (a fast axis-0 reduction of
-    # a C-contiguous array), then over the W x C remainder
-    pairs = [p.reshape(p.shape[0], -1).max(axis=0).reshape(-1, n_channels).max(axis=0)
-             for p in (np.minimum(x[1:], x[:-1]), np.minimum(x[:, 1:], x[:, :-1])) if p.size]
-    peak = (np.max(pairs, axis=0).astype(np.float64) if pairs else np.zeros(n_channels)) + sensor.dark_current_e_per_s
+    peak = _neighbour_peaks(rate if rate.ndim == 3 else rate[..., None]) + sensor.dark_current_e_per_s
     if not per_channel:
         peak = np.array([peak.max()])
     with np.errstate(divide="ignore"):
         exposure = np.where(peak > 0, np.minimum(sensor.exposure_max_s, target_fraction * sensor.saturation_e / peak),
                             sensor.exposure_max_s)
     return exposure if per_channel else float(exposure[0])
+
+
+def _neighbour_peaks(x: np.ndarray) -> np.ndarray:
+    """(H, W, C) e-/s, C-contiguous -> (C,) float64: max over pairs of 4-neighbours of the dimmer one (0: no pairs).
+
+    In blocks of a few rows, on THREADS threads: (rows, W C) views pair rows r, r + 1 and elements
+    j, j + C (horizontal neighbours), reduced over rows first (a fast axis-0 reduction), then over W.
+    A block's brightest pixel per channel bounds its pairs (those of its rows with the next row and
+    within them): after the blocks holding each channel's brightest pixel, only blocks whose bound
+    beats what those found are read again (a quarter of them for the benchmark's SL frame).
+    """
+    h, w, c = x.shape
+    flat = x.reshape(h, w * c)
+    rows = _row_blocks(flat.shape, PEAK_BLOCK_ELEMENTS)
+    bounds = _max_over_width(np.array([flat[r].max(axis=0) for r in rows]), c)  # (blocks, C)
+
+    def block(i: int, scratch: _Scratch) -> list[np.ndarray]:
+        r, below = rows[i], slice(rows[i].start, min(rows[i].stop, h - 1))  # below: rows with one under them
+        pairs = [(flat[below], flat[below.start + 1:below.stop + 1]), (flat[r, c:], flat[r, :-c])]
+        return [_max_over_width(np.minimum(a, b, out=scratch("pairs", a.shape)).max(axis=0), c)
+                for a, b in pairs if a.size]
+
+    def peaks_of(blocks: list[int]) -> list[np.ndarray]:
+        return [p for block_peaks in _each_block(len(blocks), lambda j, s: block(blocks[j], s)) for p in block_peaks]
+
+    brightest = sorted(set(np.argmax(bounds, axis=0).tolist()))
+    peaks = peaks_of(brightest)
+    if not peaks:
+        return np.zeros(c)
+    found = np.max(peaks, axis=0)
+    peaks += peaks_of([i for i in range(len(rows)) if i not in brightest and np.any(bounds[i] > found)])
+    return np.max(peaks, axis=0).astype(np.float64)
+
+
+def _max_over_width(a: np.ndarray, c: int) -> np.ndarray:
+    """(..., W C) -> (..., C): max over W, by halving the row (long maxima, not W reductions of C values)."""
+    while a.shape[-1] > c:
+        k = (a.shape[-1] // c + 1) // 2 * c                  # first and last ceil(W / 2) pixels: all of them
+        a = np.maximum(a[..., :k], a[..., a.shape[-1] - k:])
+    return a
 
 
 @dataclass(frozen=True, eq=False)

@@ -106,6 +106,13 @@ def test_mixed_regimes_in_one_frame_keep_their_poisson_statistics():
             assert abs(np.mean(group == 0) - p0) < 5 * math.sqrt(p0 * (1 - p0) / group.size)
 
 
+def test_every_pixel_drawn_keeps_the_poisson_statistics(monkeypatch):
+    # The two tests above, with no block taken as sparse: the faint pixels are thinned among all.
+    monkeypatch.setattr(S, "SPARSE_MAX_FRACTION", -1.0)
+    test_shot_noise_is_poisson_bin_by_bin(0.004)
+    test_mixed_regimes_in_one_frame_keep_their_poisson_statistics()
+
+
 def test_gaussian_regime_has_variance_equal_to_mean():
     counter = replace(SENSOR, read_noise_e=0.0, system_gain_dn_per_e=1.0, black_level_dn=0.0, bit_depth=16,
                       prnu=0.0, dsnu_e_per_s=0.0, dark_current_e_per_s=0.0)
@@ -177,6 +184,53 @@ def test_temporal_noise_comes_from_the_seed_alone(monkeypatch):
     assert abs(np.corrcoef(a.ravel().astype(float), b.ravel().astype(float))[0, 1]) < 5 / math.sqrt(a.size)
 
 
+def _sl_like(shape=(512, 512, 2), lit_columns=slice(448, 512), mean_e=400.0, t=1e-5) -> np.ndarray:
+    """e-/s: dark but for a band of lit columns in channel 1, at exposure t (s) mean_e electrons."""
+    rate = np.zeros(shape, dtype=np.float32)
+    rate[:, lit_columns, 1] = mean_e / t
+    return rate
+
+
+def test_dark_pixels_of_a_sparse_frame_have_the_exact_read_noise_distribution():
+    # An SL frame's background: no electron at a 10 us exposure, so each DN is the read noise alone,
+    # round(K N(0, 12 e-) + 64) (3.84 DN rms), drawn from the inversion table. Compared bin by bin
+    # with the normal CDF, 5 sigma per bin (~40 bins: a correct sampler fails with p < 1e-4).
+    no_dark = replace(SENSOR, dark_current_e_per_s=0.0, dsnu_e_per_s=0.0)
+    frame = S.expose(_sl_like(), no_dark, 1e-5, seed=5)
+    dn = np.concatenate([frame[..., 0].ravel(), frame[:, :448, 1].ravel()])
+    scale = no_dark.system_gain_dn_per_e * no_dark.read_noise_e
+    k = np.arange(100)
+    cdf = np.array([0.5 * math.erfc(-(x + 0.5 - no_dark.black_level_dn) / (scale * math.sqrt(2))) for x in k])
+    pmf = np.diff(cdf, prepend=0.0)
+    observed = np.bincount(dn, minlength=k.size)[:k.size] / dn.size
+    binned = pmf > 1e-7
+    z = (observed[binned] - pmf[binned]) / np.sqrt(pmf[binned] * (1 - pmf[binned]) / dn.size)
+    assert np.abs(z).max() < 5 and dn.max() < k.size
+    # read noise recovered within 1 % (its estimate scatters by 0.1 % at 491k pixels)
+    assert math.sqrt(dn.var() - 1 / 12) / no_dark.system_gain_dn_per_e == pytest.approx(no_dark.read_noise_e, rel=0.01)
+
+
+COUNTER = replace(SENSOR, read_noise_e=0.0, system_gain_dn_per_e=1.0, black_level_dn=0.0, bit_depth=16, prnu=0.0,
+                  dsnu_e_per_s=0.0)  # DN = electrons: shot noise alone
+
+
+@pytest.mark.parametrize("sensor, mean_e", [(replace(SENSOR, prnu=0.0, dsnu_e_per_s=0.0), 400.0), (COUNTER, 10.0)])
+def test_lit_pixels_of_a_sparse_frame_keep_shot_and_read_noise(monkeypatch, sensor, mean_e):
+    # 1/16 of the frame lit, in the Gaussian (400 e-) or the Poisson regime (10 e-): those pixels
+    # alone are drawn; their mean and variance (e-) are those of a frame lit all over, and the model's.
+    k, black = sensor.system_gain_dn_per_e, sensor.black_level_dn
+    sparse = S.expose(_sl_like(mean_e=mean_e), sensor, 1e-5, seed=8)
+    dense = S.expose(np.full((256, 256), mean_e / 1e-5, dtype=np.float32), sensor, 1e-5, seed=9)
+    expected_e = mean_e + sensor.dark_current_e_per_s * 1e-5
+    for lit in (sparse[:, 448:, 1], dense):
+        e = (lit.astype(np.float64) - black) / k
+        # 5 sigma for the mean (sqrt(var / N), N = 32k or 65k); 4 % for the variance (its scatter < 0.8 %)
+        assert abs(e.mean() - expected_e) < 5 * math.sqrt(e.var() / e.size)
+        assert e.var() == pytest.approx(expected_e + sensor.read_noise_e ** 2 + 1 / (12 * k ** 2), rel=0.04)
+    monkeypatch.setattr(S, "THREADS", 1)  # seeded: the same frame on any number of threads
+    np.testing.assert_array_equal(S.expose(_sl_like(mean_e=mean_e), sensor, 1e-5, seed=8), sparse)
+
+
 def test_qe_file_is_the_documented_model():
     table = _qe_table()
     lam = np.array(sorted(table))
@@ -234,6 +288,22 @@ def test_auto_exposure_puts_the_brightest_pixel_at_the_target():
     high_gain = replace(SENSOR, system_gain_dn_per_e=0.5)  # the ADC saturates at 8062 e-
     peak_adc = (rate.max() + SENSOR.dark_current_e_per_s) * S.auto_exposure(rate, high_gain)
     assert 0.8 * (4095 - 64) / 0.5 <= peak_adc <= 0.81 * (4095 - 64) / 0.5
+
+
+@pytest.mark.parametrize("shape", [(768, 1024, 8), (97, 131, 5), (1, 50, 3), (50, 1, 3), (64, 80)])
+def test_auto_exposure_reads_the_brightest_neighbour_pair_exactly(shape):
+    # Blocks are skipped where their brightest pixel cannot beat the pairs found: the result must be
+    # the brute-force max over all 4-neighbour pairs of the dimmer pixel, per channel.
+    rng = np.random.default_rng(sum(shape))
+    rate = (rng.random(shape) ** 8 * 1e6).astype(np.float32)  # a few bright pixels among many dim ones
+    x = rate if rate.ndim == 3 else rate[..., None]
+    pairs = [np.minimum(x[1:], x[:-1]), np.minimum(x[:, 1:], x[:, :-1])]
+    peak = np.max([p.max(axis=(0, 1)) for p in pairs if p.size], axis=0).astype(np.float64)
+    peak += SENSOR.dark_current_e_per_s
+    expected = np.minimum(SENSOR.exposure_max_s, 0.8 * SENSOR.saturation_e / peak)
+    if rate.ndim == 3:
+        np.testing.assert_array_equal(S.auto_exposure(rate, SENSOR, per_channel=True), expected)
+    assert S.auto_exposure(rate, SENSOR) == expected.min()
 
 
 def test_auto_exposure_of_a_dim_scene_is_the_frame_time():
