@@ -97,8 +97,6 @@ def _rotation(rotate_deg) -> np.ndarray:
 
 def pose_scene(scene, pose_cfg: dict):
     """The slsim Scene with every shape moved rigidly by ``pose_cfg`` (frame_config's "pose")."""
-    from slsim.scene import Scene, Shape
-
     if not any(pose_cfg["rotate_deg"]) and not any(pose_cfg["translate_mm"]):
         return scene
     centre = np.asarray(pose_cfg["center_mm"] if pose_cfg["center_mm"] is not None
@@ -106,13 +104,7 @@ def pose_scene(scene, pose_cfg: dict):
     T = np.eye(4)
     T[:3, :3] = _rotation(pose_cfg["rotate_deg"])
     T[:3, 3] = centre - T[:3, :3] @ centre + np.asarray(pose_cfg["translate_mm"], dtype=np.float64)
-    moved = []
-    for s in scene.shapes:
-        mesh = s.mesh.copy()
-        mesh.apply_transform(T)
-        moved.append(Shape(name=s.name, mesh=mesh, material=s.material, smooth=s.smooth))
-    return Scene(name=scene.name, description=scene.description, rig=scene.rig, shapes=tuple(moved),
-                 record=scene.record, motion=scene.motion)
+    return scene.transformed(T)
 
 
 def render_frame(config: dict, out_dir: Path, *, source: str = "<suite>") -> float:

@@ -34,12 +34,11 @@ from __future__ import annotations
 
 import copy
 import re
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from slsim.config import ConfigError, as_float, as_int, as_vector, check_keys
+from slsim.config import ConfigError, as_float, as_int, as_vector, check_keys, read_toml
 
 __all__ = ["Pose", "SceneSpec", "Suite", "load_suite", "apply_overrides", "DECODER_METHODS"]
 
@@ -172,12 +171,7 @@ def _scene(table: dict, *, source: Path, field: str) -> SceneSpec:
     check_keys(table, source=src, section=field, required=("file",), optional=("name", "set", "pose"))
     path = Path(str(table["file"]))
     path = path if path.is_absolute() else (source.parent / path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{src}: {field}.file: scene file not found: {path}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{src}: {field}.file: {path}: not valid TOML ({exc})") from None
+    data = read_toml(path, what="scene file", where=f"{src}: {field}.file")
     data = apply_overrides(data, _overrides(table.get("set", {}), source=src, field=f"{field}.set"),
                            source=src, field=f"{field}.set")
     poses_raw = table.get("pose", [{}])
@@ -224,12 +218,7 @@ def load_suite(path: str | Path) -> Suite:
 
     path = Path(path)
     src = str(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{src}: suite file not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{src}: not valid TOML ({exc})") from None
+    data = read_toml(path, what="suite file")
     check_keys(data, source=src, section="", required=("name", "scene", "cameras"),
                optional=("sensor", "exposure_ms", "spp", "width_px", "height_px", "methods", "seeds", "manual",
                          "tolerance", "identify", "description"))

@@ -14,14 +14,13 @@ times an optional even polynomial 1 + v2 r_d^2 + v4 r_d^4 in normalised distorte
 """
 from __future__ import annotations
 
-import tomllib
 from dataclasses import asdict, dataclass, fields
 from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
-from slsim.config import ConfigError, check_keys
+from slsim.config import ConfigError, check_keys, read_toml
 
 #: Named cameras: ``cameras/NAME.toml`` with [provenance], [geometry] (this module) and [sensor] tables.
 CAMERAS_DIR = Path(__file__).resolve().parents[1] / "cameras"
@@ -161,10 +160,7 @@ def camera_file(spec: str) -> Path:
 def read_camera_table(spec: str, table: str) -> tuple[Path, dict]:
     """(file, its ``[table]``) of a camera file; ConfigError naming the file when absent or invalid."""
     path = camera_file(spec)
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from exc
+    data = read_toml(path, what="camera file")
     if table not in data:
         raise ConfigError(f"{path}: {table}: required table is missing")
     return path, data[table]

@@ -6,7 +6,9 @@ the input without reading the code.
 from __future__ import annotations
 
 import difflib
+import tomllib
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 
@@ -64,3 +66,15 @@ def as_vector(value: Any, *, source: str, field: str, length: int) -> tuple[floa
     if not isinstance(value, (list, tuple)) or len(value) != length:
         raise ConfigError(f"{where(source, field)}: expected a list of {length} numbers, got {value!r}")
     return tuple(as_float(v, source=source, field=f"{field}[{i}]") for i, v in enumerate(value))
+
+
+def read_toml(path: str | Path, *, what: str = "file", where: str = "") -> dict:
+    """Parse a TOML file; ConfigError ``"<where>: <path>: <what> not found"`` / ``"... not valid TOML (...)"``."""
+    path = Path(path)
+    prefix = f"{where}: " if where else ""
+    try:
+        return tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{prefix}{path}: {what} not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{prefix}{path}: not valid TOML ({exc})") from None

@@ -17,7 +17,7 @@ import numpy as np
 from slsim import backend, bayer, preview, shapes, spectra
 from slsim import sensor as sensor_model
 from slsim.camera import CameraConfig
-from slsim.config import ConfigError
+from slsim.config import ConfigError, read_toml
 from slsim.filters import FilterSet, load_filter_set
 from slsim.frame import ELECTRON_UNITS, RADIANCE_UNITS, Frame, save_frame
 from slsim.projector import Projector, ProjectorConfig
@@ -214,11 +214,9 @@ def render_calibration_set(out_dir: str | Path, *, camera: CameraConfig, filter_
     checkerboard. Poses already on disk (complete: frames are written atomically) are kept, so an
     interrupted set resumes where it stopped. Returns the pose directories.
     """
-    import tomllib
-
     from slsim.scene import scene_from_dict
 
-    base = tomllib.loads(Path(scene_file).read_text())
+    base = read_toml(scene_file, what="calibration scene")
     board = (base.get("shape") or [{}])[0]
     if board.get("type") != "checkerboard":
         raise ConfigError(f"{scene_file}: shape[0].type: expected 'checkerboard' (a calibration target), "

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import copy
 import inspect
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -18,7 +17,7 @@ import numpy as np
 import trimesh
 
 from slsim import shapes
-from slsim.config import ConfigError, as_float, as_int, as_vector, check_keys
+from slsim.config import ConfigError, as_float, as_int, as_vector, check_keys, read_toml
 from slsim.tissue import Material, material_from_value
 
 
@@ -84,11 +83,17 @@ class Scene:
         """The scene with its shapes moved by the motion at ``time_s`` (itself when static)."""
         if self.motion is None:
             return self
-        offset = self.motion.displacement_mm(time_s)
+        transform = np.eye(4)
+        transform[:3, 3] = self.motion.displacement_mm(time_s)
+        return self.transformed(transform)
+
+    def transformed(self, transform: np.ndarray) -> Scene:
+        """The scene with every shape moved by the (4, 4) rigid ``transform`` (camera frame, mm); the
+        record is kept as it is (it describes the scene before the transform)."""
         moved = []
         for shape in self.shapes:
             mesh = shape.mesh.copy()
-            mesh.apply_translation(offset)
+            mesh.apply_transform(transform)
             moved.append(Shape(name=shape.name, mesh=mesh, material=shape.material, smooth=shape.smooth))
         return Scene(name=self.name, description=self.description, rig=self.rig, shapes=tuple(moved),
                      record=self.record, motion=self.motion)
@@ -299,11 +304,4 @@ def _motion(table: dict | None, source: str) -> Motion | None:
 
 def load_scene(path: str | Path) -> Scene:
     """Read and validate a scene TOML file."""
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError as exc:
-        raise ConfigError(f"{path}: scene file not found") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from exc
-    return scene_from_dict(data, source=str(path))
+    return scene_from_dict(read_toml(path, what="scene file"), source=str(path))

@@ -49,14 +49,13 @@ import copy
 import hashlib
 import json
 import re
-import tomllib
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from slsim.config import ConfigError, as_float, as_int, as_vector, check_keys, where
+from slsim.config import ConfigError, as_float, as_int, as_vector, check_keys, read_toml, where
 from slsim.projector import N_FIBRES, ProjectorConfig
 from slsim.settings import CAPTURE_MODES, RenderSettings
 
@@ -307,13 +306,7 @@ class Sweep:
 def load_sweep(path: str | Path) -> Sweep:
     """Read and validate a sweep TOML file; errors name the file and the field."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError as exc:
-        raise ConfigError(f"{path}: sweep file not found") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from exc
-    return sweep_from_dict(data, source=str(path), base_dir=path.parent)
+    return sweep_from_dict(read_toml(path, what="sweep file"), source=str(path), base_dir=path.parent)
 
 
 def sweep_from_dict(data: dict, *, source: str = "<sweep>", base_dir: str | Path = ".") -> Sweep:

@@ -21,14 +21,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
-from slsim.config import ConfigError, as_float, check_keys
+from slsim.config import ConfigError, as_float, check_keys, read_toml
 from slsim.grid import WAVELENGTH_MAX_NM, WAVELENGTH_MIN_NM
 from slsim.spectra import HAEMOGLOBIN_FILE, SPECTRA_DIR, load_csv_spectra, read_provenance
 
@@ -217,12 +216,7 @@ def load_tissue(name_or_path: str | Path) -> TissueOptics:
         if not path.is_file():
             raise ConfigError(f"tissue preset {str(name_or_path)!r}: unknown (shipped presets: "
                               f"{', '.join(preset_names())}; or give a .toml file)")
-    if not path.is_file():
-        raise ConfigError(f"{path}: tissue preset file not found")
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from exc
+    data = read_toml(path, what="tissue preset file")
     if path.parent == TISSUES_DIR:
         read_provenance(path)  # shipped presets must say where their numbers come from
     return tissue_from_dict(data, source=str(path))
