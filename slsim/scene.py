@@ -2,8 +2,11 @@
 
 Coordinates are the camera frame (x right, y down, z forward, mm); the camera sits at the origin.
 A scene file (see scenes/plane.toml) holds ``name``, ``description``, an optional ``[rig]`` table,
-an optional ``[motion]`` table (respiration) and a list of ``[[shape]]`` tables. Every field is
-validated with an error naming file and field.
+an optional ``[motion]`` table (respiration) and a list of ``[[shape]]`` tables. A shape's ``type``
+is one of SHAPE_TYPES: ``plane``, ``sphere``, ``mesh`` (a user file), or a generator of the scene
+library (slsim.shapes: ``slab``, ``checkerboard``, ``heart``, ``bowel``, ``polyp``, ``liver``, whose
+other fields are the generator's keyword arguments); it is made of a grey paint (``albedo``) or a
+tissue (``material``, see slsim.tissue). Every field is validated with an error naming file and field.
 """
 from __future__ import annotations
 
