@@ -208,16 +208,23 @@ def material_dicts(material: Material, *, broad_light: bool = False) -> tuple[di
 
 def volumetric_max_depth(scene: Scene, settings: RenderSettings) -> int:
     """Path vertex cap for media: ``settings.volumetric_max_depth`` or the depth at which the most
-    scattering medium's albedo^depth falls below _VOLUMETRIC_TRUNCATION (no Russian roulette: Mitsuba's
-    volpath roulette biased a thick slab's reflectance low by ~5 % at albedo 0.99, g = 0.9)."""
+    scattering medium's albedo^depth falls below _VOLUMETRIC_TRUNCATION. Russian roulette is off: with
+    the throughput weighted by the albedo the cap already ends the paths, and one run with volpath's
+    roulette (2^16 paths, albedo 0.99, g 0.9) read a thick slab 5 % low (not re-examined)."""
     if settings.volumetric_max_depth is not None:
         return settings.volumetric_max_depth
-    albedos = [s.material.tissue.scattering_per_mm(_MATERIAL_GRID_NM)
-               / (s.material.tissue.scattering_per_mm(_MATERIAL_GRID_NM)
-                  + s.material.tissue.absorption_per_mm(_MATERIAL_GRID_NM))
-               for s in scene.shapes if s.material.needs_medium]
-    a_max = float(np.max(albedos))
-    return int(np.clip(np.ceil(np.log(_VOLUMETRIC_TRUNCATION) / np.log(a_max)), 64, 200_000))
+    return _depth_for_albedo(max(float(np.max(_single_scattering_albedo(s.material.tissue, _MATERIAL_GRID_NM)))
+                                 for s in scene.shapes if s.material.needs_medium))
+
+
+def _single_scattering_albedo(tissue: TissueOptics, wavelength_nm) -> np.ndarray:
+    mu_s = tissue.scattering_per_mm(wavelength_nm)
+    return mu_s / (mu_s + tissue.absorption_per_mm(wavelength_nm))
+
+
+def _depth_for_albedo(albedo: float) -> int:
+    """Path vertex cap at which albedo^depth < _VOLUMETRIC_TRUNCATION (64 .. 200 000)."""
+    return int(np.clip(np.ceil(np.log(_VOLUMETRIC_TRUNCATION) / np.log(albedo)), 64, 200_000))
 
 
 def _mitsuba_mesh(name: str, mesh, material: Material, smooth: bool, broad_light: bool) -> mi.Mesh:
@@ -334,8 +341,7 @@ class DiffusionTerm:
             t = tissue_of[shape_index[j]]
             mu_a, mu_s = t.absorption_per_mm(wl[k]), t.scattering_per_mm(wl[k])
             albedo[k], mu_t[k], g[k] = mu_s / (mu_s + mu_a), mu_s + mu_a, t.anisotropy
-            r_d, f0 = t.total_diffuse_reflectance(wl[k]), t.specular_reflectance
-            r_tot[k] = (1.0 - f0) ** 2 * r_d / (1.0 - f0 * r_d)
+            r_tot[k] = t.diffuse_reflectance_through_surface(wl[k])
         footprint = (projector.support_radius * distance[beams]
                      / np.sqrt(np.maximum(cos_incidence[beams], 0.05)))  # area-preserving disc radius
         r_max, table = beam_profiles(albedo=albedo, anisotropy=g, extinction_per_mm=mu_t,
@@ -510,27 +516,30 @@ class _FibreEstimator:
         share = dr.select(lit, n_fibre / 4.0, 0.0)
         r_fibre = mi.UInt32(dr.select(lit, fibre, _DEFENSIVE_ROW))
         u_fibre, u_defensive = sampler.next_1d(), sampler.next_1d()
-        wavelengths, pdfs = [], []
-        for i in range(4):
-            from_fibre = lit & (i < n_fibre)
-            # stratified within each group of wavelengths
-            u = dr.select(from_fibre, (u_fibre + i) / n_fibre if n_fibre else u_fibre,
-                          (u_defensive + dr.select(lit, i - n_fibre, i)) / dr.select(lit, 4 - n_fibre, 4))
-            u = dr.select(u >= 1.0, u - 1.0, u)
-            if self.has_media:
-                # one wavelength per path (one-sample mixture): volpath weights the other wavelengths of
-                # a chromatic medium by ratios of free-flight pdfs, whose products over the hundreds of
-                # collisions in tissue are so heavy-tailed that a finite sample reads far too low
-                from_fibre = lit & (u_defensive < share)
-                u = u_fibre
+
+        def draw(from_fibre: mi.Bool, u: mi.Float) -> tuple[mi.Float, mi.Float]:
+            """A wavelength from the fibre's or the defensive row, and its mixture pdf."""
             lam = self._sample_row(dr.select(from_fibre, r_fibre, mi.UInt32(_DEFENSIVE_ROW)),
                                    dr.clip(u, 0.0, 0.99999994))
-            pdf = share * self._row_pdf(r_fibre, lam) + (1.0 - share) * self._row_pdf(mi.UInt32(_DEFENSIVE_ROW), lam)
-            wavelengths.append(lam)
-            pdfs.append(pdf)
-            if self.has_media:
-                wavelengths, pdfs = wavelengths * 4, pdfs * 4
-                break
+            return lam, share * self._row_pdf(r_fibre, lam) + (1.0 - share) * self._row_pdf(
+                mi.UInt32(_DEFENSIVE_ROW), lam)
+
+        if self.has_media:
+            # one wavelength per path (one-sample mixture): volpath weights the other wavelengths of a
+            # chromatic medium by ratios of free-flight pdfs, whose products over the hundreds of
+            # collisions in tissue are heavy-tailed enough to make a finite sample read low
+            lam, pdf = draw(lit & (u_defensive < share), u_fibre)
+            wavelengths, pdfs = [lam] * 4, [pdf] * 4
+        else:
+            wavelengths, pdfs = [], []
+            for i in range(4):
+                from_fibre = lit & (i < n_fibre)
+                # stratified within each group of wavelengths
+                u = dr.select(from_fibre, (u_fibre + i) / n_fibre if n_fibre else u_fibre,
+                              (u_defensive + dr.select(lit, i - n_fibre, i)) / dr.select(lit, 4 - n_fibre, 4))
+                lam, pdf = draw(from_fibre, dr.select(u >= 1.0, u - 1.0, u))
+                wavelengths.append(lam)
+                pdfs.append(pdf)
         ray = mi.RayDifferential3f(mi.Ray3f(origin, direction, 0.0, mi.Spectrum(*wavelengths)))
         L, _, _ = self.integrator.sample(self.mscene, sampler, ray, None, True)
         weights = [dr.select(pdfs[i] > 0, L[i] / pdfs[i], 0.0) for i in range(4)]
@@ -613,6 +622,13 @@ def render_image(scene: Scene, camera: CameraConfig, filter_set: FilterSet, proj
 # ------------------------------------------------------------------------------------------------
 # Validation: a thick slab's total diffuse reflectance (compared with adding-doubling by the tests)
 # ------------------------------------------------------------------------------------------------
+def _meter_film(wavelength_nm: float) -> dict:
+    """A 1 x 1 spectral film responding in +-0.05 nm around ``wavelength_nm`` (monochromatic paths)."""
+    band = f"{wavelength_nm - 0.05:g},{wavelength_nm:g},{wavelength_nm + 0.05:g}"
+    return {"type": "specfilm", "width": 1, "height": 1, "rfilter": {"type": "box"},
+            "c0": {"type": "irregular", "wavelengths": band, "values": "1,1,1"}}
+
+
 def thick_slab_reflectance(tissue: TissueOptics, wavelength_nm: float, *, samples: int = 1 << 16,
                            boundary: str = "matched", seed: int = 0) -> float:
     """Total reflectance of a thick slab of ``tissue`` in ``volumetric`` mode, collimated normal incidence.
@@ -628,7 +644,6 @@ def thick_slab_reflectance(tissue: TissueOptics, wavelength_nm: float, *, sample
         raise ValueError(f"boundary: expected 'matched' or 'material', got {boundary!r}")
 
     def meter_reading(bsdf: dict, medium: dict | None, depth: int) -> float:
-        band = f"{wavelength_nm - 0.05:g},{wavelength_nm:g},{wavelength_nm + 0.05:g}"
         slab = {"type": "cube", "bsdf": bsdf,
                 "to_world": mi.ScalarTransform4f().translate([0, 0, -500]).scale([5000, 5000, 500])}
         if medium is not None:
@@ -639,9 +654,7 @@ def thick_slab_reflectance(tissue: TissueOptics, wavelength_nm: float, *, sample
             "slab": slab,
             "meter": {"type": "rectangle", "bsdf": {"type": "null"},
                       "to_world": mi.ScalarTransform4f().translate([0, 0, 1]).scale([10, 10, 1]).rotate([1, 0, 0], 180),
-                      "sensor": {"type": "irradiancemeter",
-                                 "film": {"type": "specfilm", "width": 1, "height": 1, "rfilter": {"type": "box"},
-                                          "c0": {"type": "irregular", "wavelengths": band, "values": "1,1,1"}},
+                      "sensor": {"type": "irradiancemeter", "film": _meter_film(wavelength_nm),
                                  "sampler": {"type": "independent", "sample_count": 1}}}})
         return float(np.asarray(mi.render(scene, spp=samples, seed=seed)).ravel()[0])
 
@@ -649,8 +662,7 @@ def thick_slab_reflectance(tissue: TissueOptics, wavelength_nm: float, *, sample
     bsdf, medium = material_dicts(material)
     if boundary == "matched":
         bsdf = {"type": "null"}
-    mu_a, mu_s = tissue.absorption_per_mm(wavelength_nm), tissue.scattering_per_mm(wavelength_nm)
-    depth = int(np.clip(np.ceil(np.log(_VOLUMETRIC_TRUNCATION) / np.log(mu_s / (mu_a + mu_s))), 64, 200_000))
+    depth = _depth_for_albedo(float(_single_scattering_albedo(tissue, wavelength_nm)))
     white = meter_reading({"type": "diffuse", "reflectance": {"type": "uniform", "value": 1.0}}, None, 4)
     return meter_reading(bsdf, medium, depth) / white
 
@@ -670,10 +682,9 @@ def spot_energy_fraction(tissue: TissueOptics, wavelength_nm: float, radius_mm: 
     """
     mu_a, mu_s = float(tissue.absorption_per_mm(wavelength_nm)), float(tissue.scattering_per_mm(wavelength_nm))
     mfp_mm = 1.0 / (mu_a + mu_s)
-    depth = int(np.clip(np.ceil(np.log(_VOLUMETRIC_TRUNCATION) / np.log(mu_s / (mu_a + mu_s))), 64, 200_000))
+    depth = _depth_for_albedo(mu_s / (mu_a + mu_s))
     _, medium = material_dicts(Material(tissue=tissue, subsurface="volumetric"))
     medium["scale"] = mfp_mm  # sigma_t = 1 per unit length at this wavelength
-    band = f"{wavelength_nm - 0.05:g},{wavelength_nm:g},{wavelength_nm + 0.05:g}"
     radius = min(radius_mm / mfp_mm, 2e3)  # a slab 5e3 mfp wide and 2e3 deep: semi-infinite to the light
 
     def meter_scene(disc_radius: float, *, inside: bool) -> mi.Scene:
@@ -683,8 +694,7 @@ def spot_energy_fraction(tissue: TissueOptics, wavelength_nm: float, radius_mm: 
                        "to_world": mi.ScalarTransform4f().translate([0, 0, 1e-2]).scale([disc_radius, disc_radius, 1])
                        .rotate([1, 0, 0], 180)},
              "meter": {"type": "radiancemeter", "origin": [0, 0, -1e-2], "direction": [0, 0, -1 if inside else 1],
-                       "film": {"type": "specfilm", "width": 1, "height": 1, "rfilter": {"type": "box"},
-                                "c0": {"type": "irregular", "wavelengths": band, "values": "1,1,1"}},
+                       "film": _meter_film(wavelength_nm),
                        "sampler": {"type": "independent", "sample_count": 1}}}
         if inside:
             d["tissue"] = medium

@@ -52,6 +52,16 @@ _SCALAR_FIELDS = {  # field -> (minimum, maximum, strict minimum)
 }
 
 
+def _scalars(table: dict, *, source: str, prefix: str) -> dict[str, float]:
+    """The _SCALAR_FIELDS present in ``table``, each checked against its bounds (errors name ``prefix.field``)."""
+    values = {}
+    for field, (lo, hi, strict) in _SCALAR_FIELDS.items():
+        if field in table:
+            values[field] = as_float(table[field], source=source, field=f"{prefix}.{field}" if prefix else field,
+                                     minimum=lo, maximum=hi, strict_min=strict)
+    return values
+
+
 @lru_cache(maxsize=1)
 def haemoglobin_absorption_per_mm() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Whole-blood absorption (wavelength_nm (L,), mu_a HbO2 (L,), mu_a Hb (L,)) in mm^-1, Prahl's table."""
@@ -80,9 +90,7 @@ class TissueOptics:
     source: str = ""
 
     def __post_init__(self):
-        for field, (lo, hi, strict) in _SCALAR_FIELDS.items():
-            as_float(getattr(self, field), source=f"tissue {self.name!r}", field=field, minimum=lo, maximum=hi,
-                     strict_min=strict)
+        _scalars({f: getattr(self, f) for f in _SCALAR_FIELDS}, source=f"tissue {self.name!r}", prefix="")
         if self.extra_absorber_nm or self.extra_absorption_per_mm:
             check_spectrum(self.extra_absorber_nm, self.extra_absorption_per_mm, source=f"tissue {self.name!r}",
                            field="absorber")
@@ -127,16 +135,22 @@ class TissueOptics:
         out = np.array([_adding_doubling_reflectance(round(float(a), 7), self.anisotropy) for a in albedo])
         return out.reshape(np.shape(wavelength_nm))
 
+    def diffuse_reflectance_through_surface(self, wavelength_nm) -> np.ndarray:
+        """Total diffuse reflectance through the F0 surface: (1 - F0)^2 R_d / (1 - F0 R_d).
+
+        Light entering through the boundary (1 - F0) returns R_d; at the boundary (1 - F0) leaves and
+        F0 is reflected back in, again and again.
+        """
+        r_d, f0 = self.total_diffuse_reflectance(wavelength_nm), self.specular_reflectance
+        return (1.0 - f0) ** 2 * r_d / (1.0 - f0 * r_d)
+
     def lambertian_albedo(self, wavelength_nm) -> np.ndarray:
         """The diffuse albedo A that makes a Lambertian lobe (beside the F0 specular lobe) match the medium.
 
-        Light entering through the boundary (1 - F0) returns R_d; at the boundary (1 - F0) leaves and
-        F0 is reflected back in, again and again: total diffuse = (1 - F0)^2 R_d / (1 - F0 R_d). A
-        blend of weight F0 specular and (1 - F0) Lambertian gives (1 - F0) A, hence
-        A = (1 - F0) R_d / (1 - F0 R_d).
+        A blend of weight F0 specular and (1 - F0) Lambertian reflects (1 - F0) A diffusely, hence
+        A = ``diffuse_reflectance_through_surface`` / (1 - F0) = (1 - F0) R_d / (1 - F0 R_d).
         """
-        r_d, f0 = self.total_diffuse_reflectance(wavelength_nm), self.specular_reflectance
-        return (1.0 - f0) * r_d / (1.0 - f0 * r_d)
+        return self.diffuse_reflectance_through_surface(wavelength_nm) / (1.0 - self.specular_reflectance)
 
 
 @lru_cache(maxsize=4096)
@@ -187,11 +201,7 @@ def tissue_from_dict(data: dict, *, source: str) -> TissueOptics:
     table = data["tissue"]
     check_keys(table, source=source, section="tissue", required=("name",),
                optional=("description", *_SCALAR_FIELDS))
-    values = {}
-    for field, (lo, hi, strict) in _SCALAR_FIELDS.items():
-        if field in table:
-            values[field] = as_float(table[field], source=source, field=f"tissue.{field}", minimum=lo, maximum=hi,
-                                     strict_min=strict)
+    values = _scalars(table, source=source, prefix="tissue")
     if "absorber" in data:
         absorber = data["absorber"]
         check_keys(absorber, source=source, section="absorber", required=("wavelength_nm", "absorption_per_mm"))
@@ -254,18 +264,12 @@ def material_from_value(value, *, source: str, field: str) -> Material:
         value = {"preset": value}
     if not isinstance(value, dict):
         raise ConfigError(f"{source}: {field}: expected a preset name or a table, got {value!r}")
-    overridable = tuple(_SCALAR_FIELDS)
-    check_keys(value, source=source, section=field, required=("preset",), optional=("subsurface", *overridable))
+    check_keys(value, source=source, section=field, required=("preset",), optional=("subsurface", *_SCALAR_FIELDS))
     try:
         tissue = load_tissue(value["preset"])
     except ConfigError as exc:
         raise ConfigError(f"{source}: {field}.preset: {exc}") from exc
-    overrides = {}
-    for key in overridable:
-        if key in value:
-            lo, hi, strict = _SCALAR_FIELDS[key]
-            overrides[key] = as_float(value[key], source=source, field=f"{field}.{key}", minimum=lo, maximum=hi,
-                                      strict_min=strict)
+    overrides = _scalars(value, source=source, prefix=field)
     subsurface = value.get("subsurface", "diffusion")
     if subsurface not in SUBSURFACE_MODES:
         raise ConfigError(f"{source}: {field}.subsurface: expected one of {', '.join(SUBSURFACE_MODES)}, "
