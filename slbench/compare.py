@@ -13,12 +13,11 @@ statistics of a handful of points change with every point gained or lost).
 """
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
 
-from slsim.config import ConfigError
+from slsim.config import ConfigError, read_json
 
 __all__ = ["DEFAULT_TOLERANCES", "HIGHER_IS_BETTER", "MIN_SURFACE_POINTS", "Change", "parse_tolerance",
            "tolerances", "compare_results", "regressed", "format_table", "load_results"]
@@ -75,12 +74,7 @@ def _allowed(rules: list[tuple[float, bool]], baseline: float) -> float:
 def load_results(path: str | Path) -> dict:
     """A results JSON written by ``slbench run``; ConfigError naming the file otherwise."""
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: results file not found") from None
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ConfigError(f"{path}: not valid JSON ({exc})") from None
+    data = read_json(path, not_found="results file not found")
     if not isinstance(data, dict) or data.get("format") != "slbench-results/1" or \
             not isinstance(data.get("aggregate"), dict):
         raise ConfigError(f"{path}: format: expected an slbench results file (format slbench-results/1 with "

@@ -43,6 +43,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from slsim.config import read_json
+
 __all__ = ["Calibration", "CalibrationError", "DEFAULT_Z_RANGE_MM", "CALIBRATION_FORMAT", "CALIBRATION_VERSION",
            "load_calibration", "save_calibration"]
 
@@ -350,12 +352,7 @@ def load_calibration(path) -> Calibration:
     """A calibration file (format "slrecon-calibration", version 1), an slsim ``frame.json`` (its
     ``calibration``) or a bare calibration object. Raises CalibrationError naming the file and field."""
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise CalibrationError(f"{path}: not found") from None
-    except (OSError, json.JSONDecodeError) as exc:
-        raise CalibrationError(f"{path}: not readable JSON ({exc})") from None
+    data = read_json(path, error=CalibrationError)
     if isinstance(data, dict) and "calibration" in data and "K" not in data:
         return Calibration.from_dict(data["calibration"], where=f"{path}: calibration")
     return Calibration.from_dict(data, where=str(path))

@@ -35,7 +35,6 @@ sample order (R, G, B, A) is the band order.
 """
 from __future__ import annotations
 
-import json
 import os
 import tempfile
 import zipfile
@@ -47,6 +46,7 @@ import numpy as np
 
 from slrecon.filters import FilterCurves
 from slrecon.geometry import Calibration, CalibrationError
+from slsim.config import read_json
 from slsim.frame import FRAME_FORMAT, FRAME_VERSION, write_dir_atomic
 
 __all__ = ["FrameData", "FrameReadError", "read_frame", "read_image", "IMAGE_SUFFIXES", "calibration_from_meta",
@@ -94,12 +94,7 @@ def read_frame(path, *, prefer: str = "image_dn", with_truth: bool = True) -> Fr
     meta_path, npz_path = path / "frame.json", path / "arrays.npz"
     if not path.is_dir():
         raise FrameReadError(f"{path}: not a directory (expected a frame directory with frame.json and arrays.npz)")
-    try:
-        meta = json.loads(meta_path.read_text())
-    except FileNotFoundError:
-        raise FrameReadError(f"{meta_path}: not found (is {path} a frame directory?)") from None
-    except (OSError, json.JSONDecodeError) as exc:
-        raise FrameReadError(f"{meta_path}: not valid JSON ({exc})") from None
+    meta = read_json(meta_path, error=FrameReadError, not_found=f"not found (is {path} a frame directory?)")
     if not isinstance(meta, dict) or meta.get("format") != FRAME_FORMAT:
         got = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
         raise FrameReadError(f"{meta_path}: format: expected {FRAME_FORMAT!r}, got {got!r}")

@@ -6,6 +6,7 @@ the input without reading the code.
 from __future__ import annotations
 
 import difflib
+import json
 import tomllib
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -78,3 +79,15 @@ def read_toml(path: str | Path, *, what: str = "file", where: str = "") -> dict:
         raise ConfigError(f"{prefix}{path}: {what} not found") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{prefix}{path}: not valid TOML ({exc})") from None
+
+
+def read_json(path: str | Path, *, error: type[Exception] = ConfigError, not_found: str = "not found") -> Any:
+    """Parse a JSON file; ``error("<path>: <not_found>")`` when absent, ``error("<path>: not valid JSON (...)")``
+    when unreadable or malformed."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise error(f"{path}: {not_found}") from None
+    except (OSError, json.JSONDecodeError) as exc:
+        raise error(f"{path}: not valid JSON ({exc})") from None
