@@ -1,5 +1,7 @@
-"""Command line: ``slbench run SUITE.toml --out results.json [--cache DIR] [--report report.md]`` and
-``slbench compare results.json baseline.json [--tolerance metric=value ...]``.
+"""Command line: ``slbench run SUITE.toml --out results.json [--cache DIR] [--report report.md]``,
+``slbench compare results.json baseline.json [--tolerance metric=value ...]``,
+``slbench ablate ABLATION.toml --out ablation.json [--cache DIR] [--report report.md]`` and
+``slbench report results.json --out report.md``.
 
 ``compare`` prints what changed and exits 1 when a score dropped beyond its tolerance, 0 otherwise.
 Bad input prints one line ``slbench: error: ...`` and exits with status 2.
@@ -34,10 +36,23 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("--tolerance", action="append", default=[], metavar="METRIC=VALUE",
                    help="per-metric tolerance, absolute (sen_i=0.02) or relative (surface_mean_mm=10%%)")
     c.add_argument("--all", action="store_true", help="print every compared value, not only the changes")
+    a = sub.add_parser("ablate", help="sweep a base suite's fields one at a time and plot the scores (slbench.ablate)")
+    a.add_argument("ablation", type=Path, help="ablation TOML file (see benchmarks/ablations/)")
+    a.add_argument("--out", type=Path, required=True, help="ablation results JSON to write")
+    a.add_argument("--cache", type=Path, default=DEFAULT_CACHE, help=f"frame cache directory (default {DEFAULT_CACHE})")
+    a.add_argument("--report", type=Path, default=None, help="also write a Markdown report (and its PNG beside it)")
     rp = sub.add_parser("report", help="write the Markdown report of a results JSON")
     rp.add_argument("results", type=Path)
     rp.add_argument("--out", type=Path, required=True, help="report.md (its PNG is written beside it)")
     return parser
+
+
+def _write_json(path: Path, results: dict) -> None:
+    """Write atomically: a run stopped half-way leaves no half-written results."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(results, indent=1) + "\n")
+    tmp.replace(path)
 
 
 def _run(args) -> int:
@@ -47,10 +62,7 @@ def _run(args) -> int:
 
     suite = load_suite(args.suite)
     results = run_suite(suite, args.cache)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_name(args.out.name + ".tmp")
-    tmp.write_text(json.dumps(results, indent=1) + "\n")
-    tmp.replace(args.out)
+    _write_json(args.out, results)
     print(f"wrote {args.out}: {len(results['frames'])} frames in {results['timings_s']['total']:.1f} s")
     if args.report is not None:
         print(f"wrote {write_report(results, args.report)}")
@@ -77,6 +89,19 @@ def _compare(args) -> int:
     return 1 if bad else 0
 
 
+def _ablate(args) -> int:
+    from slbench.ablate import load_ablation, run_ablation, write_ablation_report
+
+    ablation = load_ablation(args.ablation)
+    results = run_ablation(ablation, args.cache)
+    _write_json(args.out, results)
+    print(f"wrote {args.out}: {sum(len(a['points']) for a in results['axes'])} points, {ablation.n_frames} frames "
+          f"in {results['timings_s']['total']:.1f} s")
+    if args.report is not None:
+        print(f"wrote {write_ablation_report(results, args.report)}")
+    return 0
+
+
 def _report(args) -> int:
     from slbench.compare import load_results
     from slbench.report import write_report
@@ -88,7 +113,7 @@ def _report(args) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(sys.argv[1:] if argv is None else list(argv))
     try:
-        return {"run": _run, "compare": _compare, "report": _report}[args.command](args)
+        return {"run": _run, "compare": _compare, "ablate": _ablate, "report": _report}[args.command](args)
     except (ConfigError, BackendError, DecodeError, FrameReadError, OSError) as exc:
         print(f"slbench: error: {exc}", file=sys.stderr)
         return 2

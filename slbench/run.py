@@ -11,7 +11,8 @@ of it renders the scene as in its file; its ``scene.ply`` and truth are the pose
 
 Results (``run_suite``, JSON-ready): {"suite": config, "versions", "frames": [per frame:
 scene, pose, camera, seed, frame (its directory in "cache"), cached, render_s, and per decoder (methods, "manual"):
-decode scores, reconstruction counts, surface scores, timings_s {decode, reconstruct}],
+decode scores, reconstruction counts, surface scores, timings_s {decode, reconstruct}; a method also has the
+wavelength estimates of its matched spots and the per-point surface errors (``score_frame``)],
 "aggregate": {"scene/camera/decoder": {metric: {median, mean, max, std, n}}}, "timings_s"}.
 """
 from __future__ import annotations
@@ -28,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from slbench.score import metrics_dict, surface_scores
-from slbench.suite import Pose, SceneSpec, Suite, apply_overrides
+from slbench.suite import Pose, SceneSpec, Suite, apply_overrides, camera_label
 
 __all__ = ["frame_config", "frame_hash", "pose_scene", "render_frame", "score_frame", "run_suite", "aggregate",
            "flat_metrics", "group_key", "FLAT_METRICS", "Progress"]
@@ -62,7 +63,9 @@ class Progress:
 
 
 def _camera_record(spec: str) -> dict:
-    return {"spec": spec} if spec in ("rgb", "ms8") else {"spec": spec, "file_text": Path(spec).read_text()}
+    """What identifies a camera's filter set: its spec, and a filter file's text (an edit changes the hash)."""
+    return {"spec": spec} if spec in ("rgb", "ms8") or spec.startswith("equal:") else \
+        {"spec": spec, "file_text": Path(spec).read_text()}
 
 
 def frame_config(suite: Suite, scene: SceneSpec, pose: Pose, camera: str, seed: int) -> dict:
@@ -70,14 +73,13 @@ def frame_config(suite: Suite, scene: SceneSpec, pose: Pose, camera: str, seed: 
     from importlib import metadata
 
     from slsim.camera import CameraConfig, load_camera_geometry
-    from slsim.sensor import load_sensor
 
     size = {k: v for k, v in (("width_px", suite.width_px), ("height_px", suite.height_px)) if v is not None}
     geometry = load_camera_geometry(suite.sensor, **size) if suite.sensor else CameraConfig(**size)
     return {"scene": apply_overrides(scene.table, pose.overrides, source=str(suite.source), field="pose.set"),
             "pose": {k: v for k, v in pose.to_dict().items() if k not in ("name", "set")},
             "camera": geometry.to_dict(), "filter_set": _camera_record(camera),
-            "sensor": None if suite.sensor is None else asdict(load_sensor(suite.sensor)),
+            "sensor": None if suite.sensor is None else asdict(suite.sensor_config()),
             "exposure_ms": suite.exposure_ms, "spp": suite.spp, "seed": seed,
             "slsim": metadata.version("slsim")}
 
@@ -128,18 +130,33 @@ def render_frame(config: dict, out_dir: Path, *, source: str = "<suite>") -> flo
     return time.perf_counter() - t0
 
 
-def _reconstruct(calibration, uv, fibre, mesh) -> tuple[dict, dict, float]:
+def _reconstruct(calibration, uv, fibre, mesh, *, per_point: bool = False) -> tuple[dict, dict, float]:
     from slrecon.reconstruct import triangulate_spots
 
     t0 = time.perf_counter()
     rec = triangulate_spots(calibration, uv, fibre)
     seconds = time.perf_counter() - t0
-    return rec.counts(), surface_scores(rec.points_mm, mesh), seconds
+    return rec.counts(), surface_scores(rec.points_mm, mesh, per_point=per_point), seconds
+
+
+def _wavelengths(res, calibration) -> dict:
+    """The decoder's wavelength estimate of each detection matched to a true fibre (the paper's Fig. 3):
+    {"fibre", "true_nm" (the fibre's centre wavelength), "estimated_nm", "uncertainty_nm"} lists."""
+    if res.match is None or calibration.centre_wavelength_nm is None:
+        return {"fibre": [], "true_nm": [], "estimated_nm": [], "uncertainty_nm": []}
+    fibre = np.asarray(res.match.truth_fibre)
+    ok = (fibre >= 0) & np.isfinite(res.wavelength_nm)
+    return {"fibre": fibre[ok].tolist(),
+            "true_nm": np.round(calibration.centre_wavelength_nm[fibre[ok]], 3).tolist(),
+            "estimated_nm": np.round(res.wavelength_nm[ok], 3).tolist(),
+            "uncertainty_nm": np.round(res.wavelength_unc_nm[ok], 3).tolist()}
 
 
 def score_frame(frame_dir: Path, methods, *, manual: bool = True, identify_options=None) -> dict:
     """Decode (each method, and "manual" = truth correspondences), reconstruct with the true
-    calibration and score one frame directory: {decoder: {decode, reconstruct, surface, timings_s}}.
+    calibration and score one frame directory: {decoder: {decode, reconstruct, surface, timings_s}};
+    a decoder method's entry also has "wavelengths" (``_wavelengths``) and surface "points" (per-point
+    error after ICP, slbench.score.surface_scores).
     identify_options : slrecon.identify.IdentifyOptions for the decoder (None: its defaults)."""
     import trimesh
 
@@ -157,8 +174,10 @@ def score_frame(frame_dir: Path, methods, *, manual: bool = True, identify_optio
             warnings.simplefilter("ignore")
             res = decode_frame(fd, method=method, calibration=calibration, identify_options=identify_options)
         decode_s = time.perf_counter() - t0
-        counts, surface, rec_s = _reconstruct(calibration, res.centroids_px, res.identification.fibre_id, mesh)
+        counts, surface, rec_s = _reconstruct(calibration, res.centroids_px, res.identification.fibre_id, mesh,
+                                              per_point=True)
         out[method] = {"decode": metrics_dict(res.metrics), "reconstruct": counts, "surface": surface,
+                       "wavelengths": _wavelengths(res, calibration),
                        "timings_s": {"decode": decode_s, "reconstruct": rec_s,
                                      "decoder_stages": dict(res.timings_s)}}
     if manual:
@@ -195,8 +214,8 @@ def _stat(values: list[float]) -> dict:
 
 
 def group_key(scene: str, camera: str, decoder: str) -> str:
-    """``scene/camera/decoder``; a filter file's camera is named by its stem."""
-    return f"{scene}/{Path(camera).stem if camera not in ('rgb', 'ms8') else camera}/{decoder}"
+    """``scene/camera/decoder``, the camera by slbench.suite.camera_label (a filter file: its stem)."""
+    return f"{scene}/{camera_label(camera)}/{decoder}"
 
 
 def aggregate(frames: list[dict]) -> dict:
@@ -234,7 +253,7 @@ def run_suite(suite: Suite, cache_dir: str | Path, *, progress: Progress | None 
             for camera in suite.cameras:
                 for seed in suite.seeds:
                     cfg = frame_config(suite, scene, pose, camera, seed)
-                    cam_name = camera if camera in ("rgb", "ms8") else Path(camera).stem
+                    cam_name = camera_label(camera).replace(":", "_")
                     frame_dir = cache / f"{scene.name}-{pose.name}-{cam_name}-s{seed}-{frame_hash(cfg)}"
                     cached = (frame_dir / "frame.json").is_file()
                     render_s = 0.0 if cached else render_frame(cfg, frame_dir, source=str(scene.file))

@@ -76,18 +76,27 @@ def _errors(points: np.ndarray, mesh) -> dict:
             "median_mm": e["median_mm"], "rms_mm": e["rms_mm"]}
 
 
-def surface_scores(points_mm, mesh) -> dict:
+def surface_scores(points_mm, mesh, *, per_point: bool = False) -> dict:
     """Surface error of points_mm (N, 3) against a trimesh.Trimesh: {"true_pose": {...}, "icp": {...},
     "icp_translation_mm", "icp_rotation_deg"}; each error dict has n, mean_mm, std_mm, max_mm, median_mm,
-    rms_mm (NaN without points; "icp" NaN with fewer than MIN_ICP_POINTS)."""
+    rms_mm (NaN without points; "icp" NaN with fewer than MIN_ICP_POINTS). With ``per_point`` also
+    "points": {"xyz_mm": (N, 3) the points as reconstructed, "icp_error_mm": (N,) each one's distance
+    to the mesh after ICP (NaN without ICP)} for error maps (the paper's Fig. 6)."""
+    import trimesh
+
     p = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
     out = {"true_pose": _errors(p, mesh)}
     if len(p) < MIN_ICP_POINTS:
         out["icp"] = {**_errors(p[:0], mesh), "n": len(p)}
         out["icp_translation_mm"] = out["icp_rotation_deg"] = float("nan")
+        if per_point:
+            out["points"] = {"xyz_mm": np.round(p, 4).tolist(), "icp_error_mm": [float("nan")] * len(p)}
         return out
     matrix, moved = rigid_icp(p, mesh)
     out["icp"] = _errors(moved, mesh)
+    if per_point:
+        _, distance_mm, _ = trimesh.proximity.closest_point(mesh, moved)
+        out["points"] = {"xyz_mm": np.round(p, 4).tolist(), "icp_error_mm": np.round(distance_mm, 5).tolist()}
     out["icp_translation_mm"] = float(np.linalg.norm(matrix[:3, 3]))
     cos = np.clip((np.trace(matrix[:3, :3]) - 1) / 2, -1.0, 1.0)
     out["icp_rotation_deg"] = float(np.degrees(np.arccos(cos)))

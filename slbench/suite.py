@@ -3,8 +3,9 @@
 A suite file::
 
     name = "ci"
-    cameras = ["rgb", "ms8"]            # rgb, ms8, or filter set files (relative to the suite file)
+    cameras = ["rgb", "ms8"]            # rgb, ms8, equal:N[:FWHM_NM], or filter files (relative to the suite file)
     sensor = "icx204_endoscope"         # a camera in cameras/ or a camera TOML; "none": noise-free radiance
+    sensor_set = { read_noise_e = 24.0 }     # optional slsim.sensor.SensorConfig fields overriding the sensor's
     exposure_ms = 10.0                  # optional; default auto-exposure
     spp = 4
     width_px = 320                      # optional; default the sensor camera's (1024 x 768)
@@ -34,13 +35,14 @@ from __future__ import annotations
 
 import copy
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 from slsim.config import ConfigError, as_float, as_int, as_vector, check_keys, read_toml
 
-__all__ = ["Pose", "SceneSpec", "Suite", "load_suite", "apply_overrides", "DECODER_METHODS"]
+__all__ = ["Pose", "SceneSpec", "Suite", "load_suite", "suite_from_table", "apply_overrides", "camera_label",
+           "DECODER_METHODS"]
 
 DECODER_METHODS = ("ncut", "fast")
 _TOKEN = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)((?:\[\d+\])*)")
@@ -89,6 +91,20 @@ class Suite:
     manual: bool = True
     tolerance: tuple[tuple[str, str], ...] = ()
     identify: tuple[tuple[str, Any], ...] = ()
+    sensor_set: tuple[tuple[str, Any], ...] = ()
+
+    def sensor_config(self):
+        """slsim.sensor.SensorConfig of ``sensor`` with the ``sensor_set`` fields (None: no sensor)."""
+        from dataclasses import replace
+
+        from slsim.sensor import load_sensor
+
+        if self.sensor is None:
+            return None
+        try:
+            return replace(load_sensor(self.sensor), **dict(self.sensor_set))
+        except ConfigError as exc:
+            raise ConfigError(f"{self.source}: sensor_set: {exc}") from None
 
     def identify_options(self):
         """slrecon.identify.IdentifyOptions with the suite's ``identify`` fields (None: the decoder's defaults)."""
@@ -105,6 +121,7 @@ class Suite:
                 "exposure_ms": self.exposure_ms, "spp": self.spp, "width_px": self.width_px,
                 "height_px": self.height_px, "methods": list(self.methods), "seeds": list(self.seeds),
                 "manual": self.manual, "tolerance": dict(self.tolerance), "identify": dict(self.identify),
+                "sensor_set": dict(self.sensor_set),
                 "scenes": [{"file": str(s.file), "name": s.name, "poses": [p.to_dict() for p in s.poses]}
                            for s in self.scenes]}
 
@@ -187,10 +204,16 @@ def _scene(table: dict, *, source: Path, field: str) -> SceneSpec:
     return SceneSpec(file=path, name=str(table.get("name", data.get("name", path.stem))), table=data, poses=poses)
 
 
+def camera_label(spec: str) -> str:
+    """A camera's short name: "rgb", "ms8", "equal:8:40" as written; a filter file by its stem."""
+    return spec if spec in ("rgb", "ms8") or spec.startswith("equal:") else Path(spec).stem
+
+
 def _camera(spec: str, source: Path) -> str:
     from slsim.filters import load_filter_set
 
-    if spec in ("rgb", "ms8"):
+    if spec in ("rgb", "ms8") or spec.startswith("equal:"):
+        load_filter_set(spec)  # raises ConfigError on a bad equal:N spec
         return spec
     path = Path(spec) if Path(spec).is_absolute() else source.parent / spec
     load_filter_set(str(path))  # raises ConfigError naming the filter file
@@ -198,8 +221,6 @@ def _camera(spec: str, source: Path) -> str:
 
 
 def _identify(table: Any, source: str) -> tuple[tuple[str, Any], ...]:
-    from dataclasses import fields
-
     from slrecon.identify import IdentifyOptions
 
     check_keys(table, source=source, section="identify", required=(),
@@ -214,14 +235,18 @@ def _identify(table: Any, source: str) -> tuple[tuple[str, Any], ...]:
 
 def load_suite(path: str | Path) -> Suite:
     """Read and validate a suite TOML file (module docstring)."""
-    from slsim.sensor import load_sensor
-
     path = Path(path)
+    return suite_from_table(read_toml(path, what="suite file"), path)
+
+
+def suite_from_table(data: dict, path: Path) -> Suite:
+    """Validate a suite table (a suite file's content; relative paths are relative to ``path``)."""
+    from slsim.sensor import SensorConfig, load_sensor
+
     src = str(path)
-    data = read_toml(path, what="suite file")
     check_keys(data, source=src, section="", required=("name", "scene", "cameras"),
-               optional=("sensor", "exposure_ms", "spp", "width_px", "height_px", "methods", "seeds", "manual",
-                         "tolerance", "identify", "description"))
+               optional=("sensor", "sensor_set", "exposure_ms", "spp", "width_px", "height_px", "methods", "seeds",
+                         "manual", "tolerance", "identify", "description"))
     if not isinstance(data["scene"], list) or not data["scene"]:
         raise ConfigError(f"{src}: scene: expected one or more [[scene]] tables")
     scenes = tuple(_scene(t, source=path, field=f"scene[{i}]") for i, t in enumerate(data["scene"]))
@@ -233,6 +258,11 @@ def load_suite(path: str | Path) -> Suite:
     sensor = None if sensor.lower() == "none" else sensor
     if sensor is not None:
         load_sensor(sensor)
+    sensor_set = data.get("sensor_set", {})
+    if not isinstance(sensor_set, dict) or (sensor_set and sensor is None):
+        raise ConfigError(f"{src}: sensor_set: expected a table of sensor fields with a sensor, got {sensor_set!r}")
+    check_keys(sensor_set, source=src, section="sensor_set", required=(),
+               optional=tuple(f.name for f in fields(SensorConfig)))
     exposure = data.get("exposure_ms")
     size = {k: as_int(data[k], source=src, field=k, minimum=16) if k in data else None
             for k in ("width_px", "height_px")}
@@ -245,13 +275,15 @@ def load_suite(path: str | Path) -> Suite:
     tolerance = data.get("tolerance", {})
     if not isinstance(tolerance, dict):
         raise ConfigError(f"{src}: tolerance: expected a table of metric = value, got {tolerance!r}")
-    return Suite(name=str(data["name"]), source=path, scenes=scenes, identify=_identify(data.get("identify", {}), src),
-                 cameras=tuple(_camera(c, path) for c in _str_list(data, "cameras", source=src)),
-                 sensor=sensor,
-                 exposure_ms=None if exposure is None else as_float(exposure, source=src, field="exposure_ms",
-                                                                    minimum=0, strict_min=True),
-                 spp=as_int(data.get("spp", 8), source=src, field="spp", minimum=1), **size,
-                 methods=_str_list({"methods": data.get("methods", ["ncut"])}, "methods", source=src,
-                                   allowed=DECODER_METHODS),
-                 seeds=tuple(as_int(s, source=src, field=f"seeds[{i}]", minimum=0) for i, s in enumerate(seeds)),
-                 manual=manual, tolerance=tuple((str(k), str(v)) for k, v in tolerance.items()))
+    suite = Suite(name=str(data["name"]), source=path, scenes=scenes, identify=_identify(data.get("identify", {}), src),
+                  cameras=tuple(_camera(c, path) for c in _str_list(data, "cameras", source=src)),
+                  sensor=sensor, sensor_set=tuple(sensor_set.items()),
+                  exposure_ms=None if exposure is None else as_float(exposure, source=src, field="exposure_ms",
+                                                                     minimum=0, strict_min=True),
+                  spp=as_int(data.get("spp", 8), source=src, field="spp", minimum=1), **size,
+                  methods=_str_list({"methods": data.get("methods", ["ncut"])}, "methods", source=src,
+                                    allowed=DECODER_METHODS),
+                  seeds=tuple(as_int(s, source=src, field=f"seeds[{i}]", minimum=0) for i, s in enumerate(seeds)),
+                  manual=manual, tolerance=tuple((str(k), str(v)) for k, v in tolerance.items()))
+    suite.sensor_config()  # a bad sensor_set value fails here, naming the field
+    return suite

@@ -163,14 +163,15 @@ def resolve_filter_set(spec: str) -> FilterCurves:
 
 
 def filters_from_record(filter_record: dict, *, where: str = "frame.json: record.filter_set") -> FilterCurves:
-    """The filter set of a frame record: {"spec": "rgb"|"ms8"|path[, "file_text": ...]}."""
+    """The filter set of a frame record: {"spec": "rgb"|"ms8"|path|"equal:N..."[, "file_text", "file_suffix"]}
+    (a generated set's record holds its TOML text; "file_suffix" defaults to the spec's)."""
     if not isinstance(filter_record, dict) or "spec" not in filter_record:
         raise FilterError(f"{where}.spec: missing")
     spec = str(filter_record["spec"])
     text = filter_record.get("file_text")
     if text is None or spec in ("rgb", "ms8"):
         return resolve_filter_set(spec)
-    suffix = Path(spec).suffix
+    suffix = str(filter_record.get("file_suffix", Path(spec).suffix))
     with tempfile.TemporaryDirectory() as tmp:
         p = Path(tmp) / f"filters{suffix}"
         p.write_text(text)

@@ -50,7 +50,8 @@ def _parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     r = sub.add_parser("render", help="render one labelled SL frame of a scene")
     r.add_argument("scene", type=Path, help="scene TOML file (see scenes/)")
-    r.add_argument("--camera", default="ms8", help="rgb, ms8, or a filter set file (.toml bands or .csv curves)")
+    r.add_argument("--camera", default="ms8", help="rgb, ms8, equal:N[:FWHM_NM] (N modelled equal bands), or a "
+                   "filter set file (.toml bands or .csv curves)")
     r.add_argument("--spp", type=_int_at_least(1), default=16, help="samples per pixel (default 16)")
     r.add_argument("--seed", type=_int_at_least(0), default=0, help="random seed (default 0)")
     r.add_argument("--out", type=Path, required=True, help="output frame directory")
@@ -80,7 +81,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="spot-carrying board poses, on the projector's side of the image (default 8)")
     c.add_argument("--field-poses", type=_int_at_least(0), default=8,
                    help="more poses spread over the whole field of view, for the camera's intrinsics (default 8)")
-    c.add_argument("--camera", default="ms8", help="rgb, ms8, or a filter set file")
+    c.add_argument("--camera", default="ms8", help="rgb, ms8, equal:N[:FWHM_NM], or a filter set file")
     c.add_argument("--sensor", default="icx204_endoscope",
                    help="camera sensor model (default icx204_endoscope: realistic noise); 'none' for radiance only")
     c.add_argument("--spp", type=_int_at_least(1), default=8, help="samples per pixel (default 8)")

@@ -1,11 +1,13 @@
 """Camera filter sets: the spectral response of each output channel, in band order.
 
 A filter set is what a filter-ablation study varies: the RGB Bayer camera ("rgb"), the 8-band
-filter-wheel camera ("ms8"), or any user set from a TOML band list (see spectra/README.md) or a CSV
-of curves (first column wavelength_nm, one column per channel, provenance header).
+filter-wheel camera ("ms8"), N equally spaced modelled bands ("equal:N" or "equal:N:FWHM_NM",
+``slsim.spectra.equal_band_filters``), or any user set from a TOML band list (see spectra/README.md)
+or a CSV of curves (first column wavelength_nm, one column per channel, provenance header).
 """
 from __future__ import annotations
 
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -56,18 +58,45 @@ class FilterSet:
                                                  labels=list(self.names), name=self.spec)
 
 
+def equal_bands_toml(spec: str) -> str:
+    """``equal:N`` or ``equal:N:FWHM_NM`` -> the text of its filter TOML (slsim.spectra.equal_bands);
+    a frame records this text, so slrecon reads the set like any filter file."""
+    parts = spec.split(":")[1:]
+    try:
+        if len(parts) not in (1, 2):
+            raise ValueError
+        n_bands = int(parts[0])
+        fwhm_nm = float(parts[1]) if len(parts) == 2 else None
+        if n_bands < 1 or n_bands > 64 or (fwhm_nm is not None and not 1.0 <= fwhm_nm <= 400.0):
+            raise ValueError
+    except ValueError:
+        raise ConfigError(f"camera: {spec!r}: expected equal:N or equal:N:FWHM_NM with N an integer 1-64 and "
+                          f"FWHM 1-400 nm, e.g. equal:8 or equal:8:40") from None
+    bands = spectra.equal_bands(n_bands, fwhm_nm)
+    lo, hi = spectra.EQUAL_BANDS_RANGE_NM
+    how = (f"MODELLED ASSUMPTION ({spec}): {n_bands} gaussian bands, centres at {lo:g} + (k + 0.5) * {hi - lo:g} / "
+           f"{n_bands} nm, FWHM {bands[0]['fwhm_nm']:.4g} nm"
+           f"{' (1.25 x the spacing)' if fwhm_nm is None else ''}, peak transmission 0.9")
+    return spectra.band_list_toml(bands, how=how)
+
+
 def load_filter_set(spec: str) -> FilterSet:
-    """"rgb", "ms8", or a path to a ``.toml`` band list / ``.csv`` curve file -> FilterSet.
+    """"rgb", "ms8", "equal:N[:FWHM_NM]", or a path to a ``.toml`` band list / ``.csv`` curve file -> FilterSet.
 
     Raises ConfigError naming the file (or the unknown name) and what was expected.
     """
     if spec in BUILTIN_FILTER_SETS:
         msds = BUILTIN_FILTER_SETS[spec]()
+    elif spec.startswith("equal:"):
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / "filters.toml"
+            path.write_text(equal_bands_toml(spec))
+            msds = spectra.load_filter_set_toml(path)
     else:
         path = Path(spec)
         if path.suffix not in (".toml", ".csv"):
-            raise ConfigError(f"camera: unknown camera {spec!r}: expected one of "
-                              f"{', '.join(BUILTIN_FILTER_SETS)} or a filter file ending .toml or .csv")
+            raise ConfigError(f"camera: unknown camera {spec!r}: expected one of {', '.join(BUILTIN_FILTER_SETS)}, "
+                              f"equal:N[:FWHM_NM] or a filter file ending .toml or .csv")
         if not path.is_file():
             raise ConfigError(f"{path}: filter file not found")
         try:

@@ -18,7 +18,7 @@ from slsim import backend, bayer, preview, shapes, spectra
 from slsim import sensor as sensor_model
 from slsim.camera import CameraConfig
 from slsim.config import ConfigError, read_toml
-from slsim.filters import FilterSet, load_filter_set
+from slsim.filters import FilterSet, equal_bands_toml, load_filter_set
 from slsim.frame import ELECTRON_UNITS, RADIANCE_UNITS, Frame, save_frame
 from slsim.projector import Projector, ProjectorConfig
 from slsim.sensor import SensorConfig
@@ -44,16 +44,20 @@ def _versions() -> dict[str, str]:
 
 
 def _filter_record(filter_set: FilterSet) -> dict:
+    """{"spec"} for a shipped set; else also the file's text ("file_text") and its suffix ("file_suffix"),
+    so a frame can be decoded (slrecon) and rerendered without the file; "equal:N" sets record their TOML."""
     if filter_set.spec in ("rgb", "ms8"):
         return {"spec": filter_set.spec}
-    text = Path(filter_set.spec).read_text()
-    return {"spec": filter_set.spec, "file_text": text}
+    if filter_set.spec.startswith("equal:"):
+        return {"spec": filter_set.spec, "file_text": equal_bands_toml(filter_set.spec), "file_suffix": ".toml"}
+    return {"spec": filter_set.spec, "file_text": Path(filter_set.spec).read_text(),
+            "file_suffix": Path(filter_set.spec).suffix}
 
 
 def _filter_from_record(record: dict) -> FilterSet:
     if "file_text" not in record:
         return load_filter_set(record["spec"])
-    suffix = Path(record["spec"]).suffix
+    suffix = record.get("file_suffix", Path(record["spec"]).suffix)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / f"filters{suffix}"
         path.write_text(record["file_text"])

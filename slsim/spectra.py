@@ -266,6 +266,38 @@ def load_filter_set_toml(path: str | Path) -> colour.MultiSpectralDistributions:
     return colour.MultiSpectralDistributions(values, FILTER_GRID_NM, labels=[b["name"] for b in bands], name=path.stem)
 
 
+#: The source's band (paper: 420-750 nm supercontinuum), over which equal_band_filters spreads its bands.
+EQUAL_BANDS_RANGE_NM = (420.0, 750.0)
+
+
+def equal_bands(n_bands: int, fwhm_nm: float | None = None) -> list[dict]:
+    """N equally spaced ``[[band]]`` tables over EQUAL_BANDS_RANGE_NM, for filter ablations.
+
+    MODELLED ASSUMPTION (not a real camera, as filters/equal*.toml): gaussian bands centred at
+    420 + (k + 0.5) * 330 / N nm (k = 0..N-1); FWHM (nm) default 1.25 x the spacing, so neighbours
+    overlap and every wavelength of the source is seen by two bands; peak transmission 0.9.
+    """
+    if not isinstance(n_bands, int) or n_bands < 1:
+        raise ValueError(f"n_bands: expected an integer >= 1, got {n_bands!r}")
+    lo, hi = EQUAL_BANDS_RANGE_NM
+    spacing_nm = (hi - lo) / n_bands
+    fwhm = 1.25 * spacing_nm if fwhm_nm is None else float(fwhm_nm)
+    return [{"name": f"b{c:.0f}", "centre_nm": float(c), "fwhm_nm": fwhm, "peak": 0.9, "shape": "gaussian"}
+            for c in lo + (np.arange(n_bands) + 0.5) * spacing_nm]
+
+
+def band_list_toml(bands: list[dict], *, how: str) -> str:
+    """A filter TOML file's text (``[provenance]`` + ``[[band]]`` list, load_filter_set_toml's format)
+    for project-modelled bands; ``how`` says what was assumed."""
+    lines = ["[provenance]", 'source = "Project filter set for ablation studies (not a real camera)"',
+             'units = "transmission, fraction 0-1"', 'licence = "CC0-1.0 (project-made model)"',
+             'kind = "modelled"', f"how = {how!r}".replace("'", '"'), ""]
+    for b in bands:
+        lines += ["[[band]]", f'name = "{b["name"]}"', f"centre_nm = {b['centre_nm']:.4f}",
+                  f"fwhm_nm = {b['fwhm_nm']:.4f}", f"peak = {b['peak']}", f'shape = "{b["shape"]}"', ""]
+    return "\n".join(lines)
+
+
 def load_ms8_filters() -> colour.MultiSpectralDistributions:
     """The shipped 8-band filter-wheel camera (modelled), shape (401, 8) on 380-780 nm."""
     return load_filter_set_toml(SPECTRA_DIR / MS8_FILE)

@@ -537,7 +537,7 @@ def frame_inputs(config: dict, *, source: str) -> FrameInputs:
     scene = _prefixed(source, scene_from_dict, config["scene"], source=config["scene_file"])
     cam = config["camera"]
     if not isinstance(cam["filters"], str):
-        raise ConfigError(f"{source}: camera.filters: expected rgb, ms8 or a filter file, got {cam['filters']!r}")
+        raise ConfigError(f"{source}: camera.filters: expected rgb, ms8, equal:N[:FWHM_NM] or a filter file, got {cam['filters']!r}")
     filter_set = _prefixed(source, load_filter_set, cam["filters"])
     if not isinstance(cam["sensor"], str):
         raise ConfigError(f"{source}: camera.sensor: expected a camera name, a .toml file or 'none', "

@@ -1,10 +1,12 @@
 """The CI benchmark suite against its committed baseline: an unchanged decoder passes, a decoder
 that ignores colour in identification is caught (slbench compare exits 1)."""
+import json
 from pathlib import Path
 
 import pytest
 
 from slbench.cli import main
+from slbench.report import wavelength_errors
 
 SUITES = Path(__file__).resolve().parents[1] / "benchmarks" / "suites"
 
@@ -20,7 +22,17 @@ def test_ci_suite_matches_its_baseline(cache, tmp_path, capsys):
                  "--report", str(tmp_path / "report.md")]) == 0
     assert main(["compare", str(out), str(SUITES / "ci_baseline.json")]) == 0, capsys.readouterr().out
     assert "Table 1: heart_phantom, camera ms8" in (tmp_path / "report.md").read_text()
-    assert (tmp_path / "report_fig5.png").stat().st_size > 10_000
+    for fig in ("fig5", "fig3", "fig6"):
+        assert (tmp_path / f"report_{fig}.png").stat().st_size > 10_000
+    results = json.loads(out.read_text())
+    # Fig. 3: on the plane, the 8-band camera's 40 nm-spaced overlapping bands pin each matched spot's
+    # wavelength: adjacent-band ratios change steeply with wavelength, so at the frame's SNR the median error
+    # is well under the fibres' 2.6 nm spacing (measured 0.1 nm; 1 nm leaves room for noise)
+    assert wavelength_errors(results, "ms8", "fast")["median_abs_nm"] < 1.0
+    # Fig. 6: every reconstructed point carries its error after ICP
+    plane = next(f for f in results["frames"] if f["scene"] == "plane" and f["camera"] == "ms8")
+    points = plane["decoders"]["fast"]["surface"]["points"]
+    assert len(points["icp_error_mm"]) == plane["decoders"]["fast"]["reconstruct"]["n_points"] > 100
 
 
 def test_a_decoder_ignoring_colour_is_caught(cache, tmp_path, capsys):
