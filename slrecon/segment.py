@@ -17,7 +17,8 @@ Foreground stage (all methods), on the intensity s = sum of the channels (negati
 to 0), smoothed like the paper's pre-processing (Gaussian, sigma 1 px, 7 x 7):
 
 1. Background b = median of s (robust to the spots, which cover well under half of a frame; a
-   dark, roughly uniform background is assumed, as in the endoscope with its white light off).
+   dark, roughly uniform background is assumed, as in the endoscope with its white light off: a
+   flat bright image, median > 0.9 x maximum (saturated, white-lit), gives no spots and a warning).
    Noise sigma_n of the smoothed s, from the median absolute difference of neighbouring raw
    pixels (blind to spots and smooth shading) times the smoothing's noise gain.
    h = max(h_rel x (max s - b), noise_k x sigma_n, 1e-6 x max s): the H-maxima height, relative
@@ -65,7 +66,9 @@ __all__ = ["Segmentation", "SegmentationWarning", "SEGMENT_METHODS", "segment", 
            "segment_ncut_components", "segment_watershed", "find_foreground", "Foreground",
            "similarity_graph", "laplacian_eigenvectors", "kmeans_rows"]
 
-_EIGH_DENSE_MAX = 600       # graph components up to this many nodes use dense LAPACK
+_EIGH_DENSE_MAX = 1500      # graph components up to this many nodes use dense LAPACK (~0.3 s at 1500, one core)
+_EIGH_DENSE_K_RATIO = 16     # ... and larger ones when K >= nodes / 16: a big block converges slowly there
+BRIGHT_BACKGROUND_FRACTION = 0.9  # median above this fraction of the maximum: a flat bright image, no spots
 _MAX_EMBEDDING_BYTES = 2**29  # (nodes x K) float64 embedding above 512 MiB: ncut falls back to watershed
 _MAX_BLOCK_NODES = 40000      # ... and so does a graph component this large that needs eigenvectors
 _MAX_SPOT_FRACTION = 0.05     # a "spot" larger than this fraction of the image ...
@@ -212,6 +215,11 @@ def find_foreground(image: np.ndarray, *, smooth_sigma: float = 1.0, ksize: int 
     h = max(h_rel * (top - background), noise_k * noise, precision)
     if not top - background > precision or not np.isfinite(h):
         _warn(f"{where}: no spots: the image is constant (all dark or saturated)")
+        return None
+    if background > BRIGHT_BACKGROUND_FRACTION * top:
+        _warn(f"{where}: no spots: the image is flat and bright (median {background:.3g} > "
+              f"{BRIGHT_BACKGROUND_FRACTION:g} x the brightest pixel, {top:.3g}): saturated or white-lit, "
+              f"not structured light on a dark background")
         return None
     floor = background + 0.5 * h
     # Regions above the floor are independent (any path between two of them dips to the floor), and
@@ -394,12 +402,13 @@ def _subspace_eigh(L: sp.csr_matrix, k: int, start: np.ndarray, *, tol: float = 
 def _smallest_eigh(L: sp.csr_matrix, k: int) -> tuple[np.ndarray, np.ndarray]:
     """The k smallest eigenpairs (ascending) of one connected block L of the normalised Laplacian.
 
-    Up to _EIGH_DENSE_MAX nodes (or k >= n / 4): dense LAPACK. Larger: ``_subspace_eigh`` from a
-    random block of k + max(16, k / 2) columns (fixed seed: deterministic).
+    Up to _EIGH_DENSE_MAX nodes, or k >= n / _EIGH_DENSE_K_RATIO: dense LAPACK. Larger: ``_subspace_eigh``
+    from a random block of k + max(16, k / 2) columns (fixed seed: deterministic). (Measured: a 690-node
+    block with k = 104 took the subspace iteration 140+ steps and minutes; dense eigh 0.25 s.)
     """
     n = L.shape[0]
     k = min(k, n)
-    if n <= _EIGH_DENSE_MAX or 4 * k >= n:
+    if n <= _EIGH_DENSE_MAX or _EIGH_DENSE_K_RATIO * k >= n:
         return scipy.linalg.eigh(L.toarray(), subset_by_index=[0, k - 1])
     start = np.random.default_rng(0).standard_normal((n, min(n, k + max(16, k // 2))))
     return _subspace_eigh(L, k, start)
@@ -415,9 +424,9 @@ def laplacian_eigenvectors(W: sp.spmatrix, k: int, *, seeds: np.ndarray | None =
 
     Solver. The graph's connected components are found first (``scipy.sparse.csgraph``) and each
     block is solved alone; the k smallest eigenvalues over all blocks are kept, asking a block for
-    more eigenpairs until the selection is provably complete. This is the exact eigen-decomposition
-    of the block-diagonal matrix. Blocks of up to 600 nodes (one spot is ~100 at half size) use
-    dense LAPACK; larger ones a shift-invert block subspace iteration with Rayleigh-Ritz
+    a quarter more eigenpairs until the selection is provably complete. This is the exact eigen-decomposition
+    of the block-diagonal matrix. Blocks of up to 1500 nodes (one spot is ~100 at half size), or with
+    k >= nodes / 16, use dense LAPACK; larger ones a shift-invert block subspace iteration with Rayleigh-Ritz
     (``_subspace_eigh``). Not ``scipy.sparse.linalg.eigsh``: eigenvalue 0 has multiplicity ~127
     (one per isolated spot) and touching spots of different colour give clusters of eigenvalues
     ~1e-12..1e-9 (eq. 2's colour term nearly disconnects them), which ARPACK resolves badly
@@ -447,7 +456,7 @@ def laplacian_eigenvectors(W: sp.spmatrix, k: int, *, seeds: np.ndarray | None =
     blocks = [L[m][:, m] for m in members]
     per_block = np.bincount(comp[np.asarray(seeds, dtype=np.int64)], minlength=n_comp) if seeds is not None \
         else np.ones(n_comp, dtype=np.int64)
-    solved = [_smallest_eigh(b, min(len(m), q + 1)) for b, m, q in zip(blocks, members, per_block)]
+    solved = [_smallest_eigh(b, min(len(m), q + 1)) for b, m, q in zip(blocks, members, per_block, strict=True)]
     while True:
         vals = np.concatenate([v for v, _ in solved])
         owner = np.concatenate([np.full(len(v), c) for c, (v, _) in enumerate(solved)])
@@ -457,7 +466,10 @@ def laplacian_eigenvectors(W: sp.spmatrix, k: int, *, seeds: np.ndarray | None =
         if not short:
             break
         for c in short:  # this block's next eigenvalue might still beat the k-th: ask for more
-            solved[c] = _smallest_eigh(blocks[c], min(2 * len(solved[c][0]) + 1, len(members[c])))
+            have = len(solved[c][0])
+            # a quarter more, not double: each extra eigenpair of a big block costs iterations (a
+            # 4413-node heart block: 46 -> 93 pairs took 3.7 s, 46 -> 57 1.0 s)
+            solved[c] = _smallest_eigh(blocks[c], min(have + max(4, have // 4), len(members[c])))
     out_vals = np.empty(k)
     out_vecs = np.zeros((n, k))
     position = np.concatenate([np.arange(len(v)) for v, _ in solved])

@@ -8,8 +8,8 @@ functions: they return a well-formed result, empty or partial, with a warning th
 nothing is found. Invalid inputs (channel count vs the reference/filter set, wrong ndim, a dtype
 that is not a real number) raise a DecodeError/ValueError that names the problem.
 
-Examples are derandomized (the same every run) and no example database is written. Known defects
-of slrecon are the strict xfail tests at the end (each names the fix; four found here are fixed).
+Examples are derandomized (the same every run) and no example database is written. The defects
+these tests found are fixed; the last one (dead pixels in a saturated image) has its own test at the end.
 """
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ from functools import cached_property, lru_cache
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from slrecon.decode import DecodeError, decode_image
@@ -107,12 +107,6 @@ class Case:
     def image(self) -> np.ndarray:
         return self.built[0]
 
-    @property
-    def holes_in_flat_bright_areas(self) -> bool:
-        """NaN/inf (replaced by 0) in a saturated or flat bright area: the normalized cut can take
-        minutes there (see test_dead_pixels_in_a_saturated_image_make_no_spots)."""
-        return self.non_finite and self.dtype != "uint16" and (self.clip or self.kind in ("saturated", "spot_free"))
-
 
 def images(kinds=KINDS, dtypes=("float32", "float64", "uint16"), non_finite=True, min_channels=1):
     """Cases of 16-96 px, ``min_channels``-16 channels; NaN/inf only in float images."""
@@ -152,7 +146,6 @@ def _decode(image, method="fast", **kwargs):
 @ROBUST
 @given(images(), st.sampled_from(METHODS), st.booleans())
 def test_decode_image_never_crashes(case, method, specular):
-    assume(method == "fast" or not case.holes_in_flat_bright_areas)
     image = case.image
     res, caught = _decode(image, method, specular=specular)
     _check_spots(res.labels, res.centroids_px, res.area_px, res.colour, image.shape[:2], image.shape[2])
@@ -191,7 +184,6 @@ def test_no_spots_in_a_spot_free_image(case, method):
 @ROBUST
 @given(images(dtypes=("float32", "float64")), st.sampled_from(tuple(SEGMENT_METHODS)))
 def test_segment_never_crashes(case, method):
-    assume(method == "watershed" or not case.holes_in_flat_bright_areas)
     image = case.image
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -296,20 +288,16 @@ def test_a_single_channel_spot_survives_specular_removal():
     assert res.n_spots == 1
 
 
-# --- known defect (strict xfail: passes once fixed) ---------------------------------------------------------
+# --- defects found here, fixed: regression tests ------------------------------------------------------------
 
-def _known_defect(reason: str):
-    return pytest.mark.xfail(strict=True, raises=AssertionError, reason=reason)
-
-
-@_known_defect("segment.py find_foreground: in a saturated (flat bright) image the noise estimate is 0 and "
-               "h = h_rel (max - median) is tiny, so every plateau between dead (0 or NaN) pixels is a maximum: 55 "
-               "'spots' here and no warning; the normalized cut then spends minutes in _subspace_eigh (73 x 55 x 14 "
-               "px: one 690-node block with K = 104, 140+ iterations; dense eigh takes 0.25 s); fix: refuse a bright "
-               "background (median >~ max / 2) with a SegmentationWarning, and use dense eigh for blocks of up to "
-               "~3000 nodes or when K >~ n / 16")
-def test_dead_pixels_in_a_saturated_image_make_no_spots():
+@pytest.mark.parametrize("method", METHODS)
+def test_dead_pixels_in_a_saturated_image_make_no_spots(method):
+    # Was: the noise estimate of a flat bright image is 0, so every plateau between dead pixels was a
+    # maximum (55 "spots") and the normalized cut spent minutes on one 690-node block with K = 104.
+    # Now a flat bright image (median > 0.9 x max) is refused with a warning (segment.find_foreground), and
+    # such blocks go to dense eigh (segment._smallest_eigh).
     image = np.ones((64, 64, 8), np.float32)
     image[np.random.default_rng(0).random(image.shape) < 0.01] = 0.0
-    res, _ = _decode(image)
+    res, caught = _decode(image, method)
     assert res.n_spots == 0
+    assert any("flat and bright" in w for w in caught + res.info["segment_warnings"])

@@ -131,7 +131,8 @@ def _dense_projector(W: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
 @pytest.mark.parametrize("third_spot", [False, True], ids=["one component", "two components"])
 @pytest.mark.parametrize("dense_max", [600, 8], ids=["dense blocks", "subspace iteration"])
 def test_eigenvectors_equal_dense_eigh(third_spot, dense_max, monkeypatch):
-    monkeypatch.setattr(S, "_EIGH_DENSE_MAX", dense_max)  # 8: every block goes through _subspace_eigh
+    monkeypatch.setattr(S, "_EIGH_DENSE_MAX", dense_max)  # 8 (and no K rule): every block goes through
+    monkeypatch.setattr(S, "_EIGH_DENSE_K_RATIO", 0 if dense_max == 8 else 16)  # _subspace_eigh
     colours, mask, k = _tiny_case(third_spot)
     W, _ = S.similarity_graph(colours, mask)
     with warnings.catch_warnings():

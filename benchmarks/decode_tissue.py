@@ -1,0 +1,106 @@
+"""Whole-decode cost on tissue, one CPU core: every stage of ``slrecon.decode`` (pre-processing,
+segmentation, colour with the halo model, identification) per 1024 x 768 frame, fast and ncut.
+
+Frames: the heart-phantom and bowel suites' frames of one camera (default ms8), taken from the
+slbench frame cache (rendered there first when missing, as ``slbench run`` would).
+
+    .venv/bin/python benchmarks/decode_tissue.py [--camera ms8] [--cache DIR] [--runs 1]
+
+Prints a table (median and max over each scene's frames) and writes
+benchmarks/results/decode_tissue.json atomically. Targets (issue 5): fast <= 50 ms, ncut <= 2 s per
+frame. Scoring (the truth set, metrics) is not timed: it is the harness's work, not the decoder's.
+"""
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS"):
+    os.environ[_var] = "1"  # one core: must be set before numpy is imported (hence the late imports)
+
+import argparse
+import json
+import platform
+import sys
+import warnings
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+from slbench.cli import DEFAULT_CACHE
+from slbench.run import frame_config, frame_hash, render_frame
+from slbench.suite import load_suite
+from slrecon.calibrate import truth_calibration
+from slrecon.decode import decode_image
+from slrecon.filters import filters_from_record
+from slrecon.io import read_frame
+from slrecon.reference import ReferencePattern
+
+cv2.setNumThreads(1)
+TARGET_S = {"fast": 0.050, "ncut": 2.0}
+STAGES = ("preprocess", "segment", "colour", "identify", "total")
+SUITES = ("heart_phantom", "bowel")
+
+
+def suite_frames(name: str, camera: str, cache: Path) -> list[Path]:
+    """The suite's frame directories for ``camera`` (rendered into the cache when missing)."""
+    suite = load_suite(ROOT / "benchmarks" / "suites" / f"{name}.toml")
+    out = []
+    for scene in suite.scenes:
+        for pose in scene.poses:
+            cfg = frame_config(suite, scene, pose, camera, suite.seeds[0])
+            path = cache / f"{scene.name}-{pose.name}-{camera}-s{suite.seeds[0]}-{frame_hash(cfg)}"
+            if not (path / "frame.json").is_file():
+                print(f"rendering {path.name} ...", flush=True)
+                render_frame(cfg, path, source=str(scene.file))
+            out.append(path)
+    return out
+
+
+def time_frame(path: Path, method: str, runs: int) -> dict:
+    """Median over ``runs`` of each stage's seconds (decode_image's own timings, as decode_frame calls it)."""
+    fd = read_frame(path)
+    filters = filters_from_record(fd.record.get("filter_set"))
+    reference = ReferencePattern.from_calibration(truth_calibration(path), filters)
+    rows = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for _ in range(runs):
+            res = decode_image(fd.image, reference, channel_scale=fd.channel_scale, method=method, filters=filters)
+            rows.append(res.timings_s)
+    return {stage: float(np.median([r[stage] for r in rows])) for stage in STAGES} | {"n_spots": res.n_spots}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--camera", default="ms8")
+    parser.add_argument("--cache", type=Path, default=DEFAULT_CACHE)
+    parser.add_argument("--runs", type=int, default=1)
+    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "decode_tissue.json")
+    args = parser.parse_args()
+    results = {"threads": 1, "runs": args.runs, "camera": args.camera, "targets_s": TARGET_S,
+               "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(),
+                           "python": platform.python_version(), "numpy": np.__version__, "opencv": cv2.__version__},
+               "suites": {}}
+    print(f"{'suite':<14} {'method':<6} {'frames':>6} " + " ".join(f"{s + ' med/max ms':>22}" for s in STAGES))
+    for name in SUITES:
+        frames = suite_frames(name, args.camera, args.cache)
+        results["suites"][name] = {}
+        for method in ("fast", "ncut"):
+            per_frame = [{"frame": p.name, **time_frame(p, method, args.runs)} for p in frames]
+            summary = {s: {"median": float(np.median([f[s] for f in per_frame])),
+                           "max": float(np.max([f[s] for f in per_frame]))} for s in STAGES}
+            summary["meets_target"] = bool(summary["total"]["median"] <= TARGET_S[method])
+            results["suites"][name][method] = {"frames": per_frame, "summary": summary}
+            print(f"{name:<14} {method:<6} {len(frames):>6} " + " ".join(
+                f"{1e3 * summary[s]['median']:>10.0f} / {1e3 * summary[s]['max']:<9.0f}" for s in STAGES), flush=True)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = args.out.with_name(args.out.name + ".tmp")
+    tmp.write_text(json.dumps(results, indent=1) + "\n")
+    tmp.replace(args.out)
+    print(f"targets: fast <= {1e3 * TARGET_S['fast']:.0f} ms, ncut <= {TARGET_S['ncut']:.0f} s (total, median)")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
