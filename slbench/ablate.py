@@ -193,7 +193,7 @@ def plot_ablation(results: dict, path: Path) -> Path:
         ax.legend(lines[0] + more[0], lines[1] + more[1], fontsize=7, loc="lower left")
     fig.suptitle(f"slbench ablation {results['ablation']['name']}: decoder '{results['ablation']['method']}', "
                  f"mean +- std over each point's frames", fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.25 / fig.get_figheight()))  # room for the suptitle
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
