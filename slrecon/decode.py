@@ -59,7 +59,7 @@ from slrecon.geometry import Calibration
 from slrecon.identify import STAGES, Identification, IdentifyOptions, identify
 from slrecon.io import FrameData, calibration_from_meta, read_frame, write_dir_atomic
 from slrecon.metrics import DecodeMetrics, DetectionMatch, countable_fibres, decode_metrics
-from slrecon.preprocess import _finite, colour_vectors, remove_specular, spot_halos
+from slrecon.preprocess import _finite, channel_sum, colour_vectors, remove_specular, spot_halos
 from slrecon.reference import DEFAULT_PLANE_Z_MM, ReferencePattern
 from slrecon.segment import segment
 from slrecon.wavelength import WavelengthLUT
@@ -136,7 +136,7 @@ def _effective_noise_k(img: np.ndarray, noise_k: float = 5.0, real_k: float = 4.
     from slrecon.preprocess import _blur
     from slrecon.segment import _noise_sigma, _smoothing_gain
 
-    s = np.maximum(img.sum(axis=2, dtype=np.float64), 0.0)
+    s = np.maximum(channel_sum(img), 0.0)
     step = max(1, int(np.sqrt(s.size / 65536)))
     white = _noise_sigma(s, step) * _smoothing_gain(1.0, 7)
     sm = _blur(s, 1.0, 7)[::step, ::step]

@@ -55,6 +55,7 @@ CALIBRATION_VERSION = 1
 #: endoscope's working range around the 100 mm working distance, wide enough for the sphere
 #: scene's backdrop at 170 mm.
 DEFAULT_Z_RANGE_MM = (20.0, 400.0)
+EPIPOLAR_WINDOW = 3  # segments searched on each side of a spot's projection on a fibre's epipolar chord
 
 
 class CalibrationError(ValueError):
@@ -266,25 +267,49 @@ class Calibration:
         uv : (N, 2) spot centroids. fibres : indices into the rays (default all). With
         ``return_depth`` also (N, F) the depth (mm, camera z) at the closest point of the polyline
         (interpolated in 1/z along the closest segment): the spot's depth if it is that fibre's.
+
+        An epipolar curve is a slightly bent line whose vertices advance monotonically along its
+        chord. The closest point q of the curve to a spot at distance d projects onto the chord
+        within d of the spot's own projection, so searching EPIPOLAR_WINDOW segments on each side of
+        that projection is exact whenever d <= EPIPOLAR_WINDOW x the shortest segment's extent
+        along the chord (tens of px: identification only tests distances of a few px); beyond, the
+        value is an upper bound (>= the distance to the whole curve). If any fibre's curve is not
+        monotone along its chord or has vertices behind the camera, every curve is searched whole.
         """
         uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
         lines, z = self.epipolar_polylines(z_range_mm=z_range_mm, n_samples=n_samples, fibres=fibres)
-        a, b = lines[:, :-1, :], lines[:, 1:, :]  # (F, S-1, 2) segments
+        F, S = lines.shape[:2]
+        chord = lines[:, -1] - lines[:, 0]
+        length = np.linalg.norm(chord, axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            e = chord / length[:, None]
+        along = np.einsum("fsk,fk->fs", lines - lines[:, :1], e)  # (F, S) vertex positions along the chord
+        windowed = np.isfinite(along).all(axis=1) & (length > 0) & np.all(np.diff(along, axis=1) > 0, axis=1)
+        p = np.einsum("nfk,fk->nf", uv[:, None, :] - lines[None, :, 0], np.where(windowed[:, None], e, 0.0))
+        first = np.clip((along[None, :, :] <= p[:, :, None]).sum(axis=2) - 1 - EPIPOLAR_WINDOW, 0,
+                        max(S - 2 - 2 * EPIPOLAR_WINDOW, 0))
+        width = min(2 * EPIPOLAR_WINDOW + 1, S - 1)
+        if not windowed.all():  # rare: search every curve whole
+            first[:] = 0
+            width = S - 1
+        seg = first[:, :, None] + np.arange(width)  # (N, F, W) segment indices
+        fi = np.arange(F)[None, :, None]
+        a, b = lines[fi, seg], lines[fi, seg + 1]  # (N, F, W, 2)
         ab = b - a
-        len2 = np.einsum("fsk,fsk->fs", ab, ab)
+        len2 = np.einsum("nfwk,nfwk->nfw", ab, ab)
         ok = np.isfinite(len2)
         len2 = np.where(ok & (len2 > 0), len2, 1.0)
-        ap = uv[:, None, None, :] - a[None]  # (N, F, S-1, 2)
-        t = np.clip(np.einsum("nfsk,fsk->nfs", ap, np.nan_to_num(ab)) / len2[None], 0.0, 1.0)
-        closest = a[None] + t[..., None] * ab[None]
-        d2 = np.sum((uv[:, None, None, :] - closest) ** 2, axis=-1)
-        d2 = np.where(ok[None], d2, np.inf)
-        s = np.argmin(d2, axis=2)  # (N, F)
-        dist = np.sqrt(np.take_along_axis(d2, s[..., None], axis=2)[..., 0])
+        ap = uv[:, None, None, :] - a
+        t = np.clip(np.einsum("nfwk,nfwk->nfw", ap, np.nan_to_num(ab)) / len2, 0.0, 1.0)
+        d2 = np.sum((ap - t[..., None] * ab) ** 2, axis=-1)
+        d2 = np.where(ok, d2, np.inf)
+        w = np.argmin(d2, axis=2)[..., None]  # (N, F, 1)
+        dist = np.sqrt(np.take_along_axis(d2, w, axis=2)[..., 0])
         if not return_depth:
             return dist
-        tt = np.take_along_axis(t, s[..., None], axis=2)[..., 0]
-        inv = (1.0 / z[s]) * (1 - tt) + (1.0 / z[s + 1]) * tt
+        s_best = np.take_along_axis(seg, w, axis=2)[..., 0]
+        tt = np.take_along_axis(t, w, axis=2)[..., 0]
+        inv = (1.0 / z[s_best]) * (1 - tt) + (1.0 / z[s_best + 1]) * tt
         return dist, 1.0 / inv
 
     def triangulate(self, uv, fibres, *, return_ranges: bool = False):

@@ -60,7 +60,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import splu
 from skimage.segmentation import watershed
 
-from slrecon.preprocess import _blur, _finite, check_image, colour_vectors
+from slrecon.preprocess import _blur, _finite, channel_sum, check_image, colour_vectors
 
 __all__ = ["Segmentation", "SegmentationWarning", "SEGMENT_METHODS", "segment", "segment_ncut",
            "segment_ncut_components", "segment_watershed", "find_foreground", "Foreground",
@@ -200,11 +200,11 @@ def find_foreground(image: np.ndarray, *, smooth_sigma: float = 1.0, ksize: int 
     if not h_rel > 0 or not noise_k >= 0:
         raise ValueError(f"{where}: need h_rel > 0 and noise_k >= 0, got {h_rel}, {noise_k}")
     img = np.ascontiguousarray(image, dtype=np.float32)
-    height, width, n_ch = img.shape
-    s_full = (img.reshape(-1, n_ch) @ np.ones(n_ch, np.float32)).reshape(height, width).astype(np.float64)
+    height, width = img.shape[:2]
+    s_full = channel_sum(img)
     if not np.isfinite(s_full).all():  # a NaN/inf in any channel makes the sum non-finite: cheap test
         img = _finite(img, where=where)
-        s_full = img.sum(axis=2, dtype=np.float64)
+        s_full = channel_sum(img)
     step = max(1, int(np.sqrt(s_full.size / 65536)))  # a ~64k-pixel subsample is plenty for medians
     noise = _noise_sigma(s_full, step) * _smoothing_gain(smooth_sigma, ksize)  # before clipping at 0
     np.maximum(s_full, 0.0, out=s_full)

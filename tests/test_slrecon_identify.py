@@ -275,6 +275,27 @@ def test_epipolar_distance_with_distortion_is_zero_on_the_ray():
     assert np.all(gap < 1e-6)
 
 
+def test_windowed_epipolar_search_equals_the_whole_polyline(monkeypatch):
+    """The windowed search (segments around the spot's projection on the chord) gives the whole
+    polyline's distance and depth: exactly where the distance is within the window (here every pair,
+    as the curves are near-straight), never less anywhere."""
+    import slrecon.geometry as geometry
+
+    cal = Calibration.from_dict(probe_calibration(distortion=(-0.15, 0.02, 0.001, -0.001, 0.0)))
+    rng = np.random.default_rng(1)
+    on_rays = cal.project(cal.ray_points_at_depth([60.0, 140.0]).reshape(-1, 3))
+    uv = np.vstack([np.column_stack([rng.uniform(0, 1024, 60), rng.uniform(0, 768, 60)]),
+                    on_rays + rng.normal(0.0, 2.0, on_rays.shape)])
+    d, z = cal.epipolar_distance(uv, return_depth=True)
+    monkeypatch.setattr(geometry, "EPIPOLAR_WINDOW", 10**6)  # every segment of every curve
+    d_all, z_all = cal.epipolar_distance(uv, return_depth=True)
+    near = d_all <= 30.0  # < 3 segments of >= 21 px: inside the window, must be exact
+    assert near.sum() > 500
+    np.testing.assert_allclose(d[near], d_all[near], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(z[near], z_all[near], rtol=1e-12)
+    assert np.all(d >= d_all - 1e-9)
+
+
 def test_calibration_errors_name_the_field():
     good = probe_calibration()
     for key, value, match in [("K", [[1, 0], [0, 1]], "K: expected shape"),
