@@ -92,6 +92,15 @@ def _rendered_r90_mm(scene, fibre: int, hit_mm: np.ndarray, mm_per_px: float, sp
     return float(r[order][np.searchsorted(np.cumsum(image.ravel()[order]), 0.9 * total)]) * mm_per_px
 
 
+def _sample_boost(reflectance: float) -> int:
+    """How many times ``samples`` a spot-spread measurement takes: ~0.5 / R_d as a power of 2, 1..64.
+
+    The reciprocal measurement's relative noise grows as fewer paths come back (~1 / sqrt(R_d)),
+    while those paths are short and cheap: at R_d ~ 2 % (liver at 440 nm) one measurement at the base
+    count was +-3.6 % (6 seeds), enough to push a single-seed r90 and energy out of tolerance."""
+    return int(2 ** np.clip(np.round(np.log2(0.5 / max(reflectance, 1e-6))), 0, 6))
+
+
 def spot_spread(samples: int) -> list[dict]:
     """Per preset and fibre wavelength: 90 %-energy radius and total energy of a spot, volumetric vs diffusion.
 
@@ -99,7 +108,7 @@ def spot_spread(samples: int) -> list[dict]:
     radius and at 30 times it (``spot_energy_fraction``, reciprocal measurement), r90 where
     C / C(30 r90) = 0.9 (log-linear interpolation). diffusion: the radius of its tabulated profile; its energy is the
     adding-doubling R_d it is normalised to. "rendered": r90 of the diffusion-mode spot as rendered
-    on a slab (includes the beam's footprint, ~0.5 mm).
+    on a slab (includes the beam's footprint, ~0.5 mm). Dim rows get more paths (``_sample_boost``).
     """
     from slsim.render import spot_energy_fraction
 
@@ -113,14 +122,15 @@ def spot_spread(samples: int) -> list[dict]:
             mu_a, mu_s = float(tissue.absorption_per_mm(wl)), float(tissue.scattering_per_mm(wl))
             medium = {"albedo": mu_s / (mu_a + mu_s), "anisotropy": tissue.anisotropy, "extinction_per_mm": mu_a + mu_s}
             r90_diffusion = energy_radius_mm(0.9, **medium)
+            r_d = float(tissue.total_diffuse_reflectance(wl))
+            n = samples * _sample_boost(r_d)
             t0 = time.perf_counter()
             radii = r90_diffusion * np.array([0.5, 0.75, 1.0, 1.33, 2.0, 3.0])
-            fractions = np.array([spot_energy_fraction(tissue, wl, r, samples=samples, seed=5) for r in radii])
-            total = spot_energy_fraction(tissue, wl, 30 * r90_diffusion, samples=samples, seed=6)
+            fractions = np.array([spot_energy_fraction(tissue, wl, r, samples=n, seed=5) for r in radii])
+            total = spot_energy_fraction(tissue, wl, 30 * r90_diffusion, samples=n, seed=6)
             encircled = np.maximum.accumulate(fractions / total)
             r90_volumetric = float(np.exp(np.interp(0.9, encircled, np.log(radii))))
-            r_d = float(tissue.total_diffuse_reflectance(wl))
-            row = {"preset": preset, "fibre": fibre, "wavelength_nm": wl, "radii_mm": radii.tolist(),
+            row = {"preset": preset, "fibre": fibre, "wavelength_nm": wl, "samples": n, "radii_mm": radii.tolist(),
                    "encircled_fraction": encircled.tolist(),
                    "volumetric": {"energy": total, "r90_mm": r90_volumetric, "time_s": time.perf_counter() - t0},
                    "diffusion": {"energy": r_d, "r90_mm": r90_diffusion},
