@@ -83,18 +83,22 @@ def test_ablation_runs_and_read_noise_costs_identifications(tmp_path):
     (tmp_path / "a.toml").write_text('name = "a"\nsuite = "base.toml"\n'
                                      '[[axis]]\nname = "read noise"\nfield = "sensor_set.read_noise_e"\n'
                                      'values = [12.0, 3000.0]\n'
-                                     '[[axis]]\nname = "filters"\nfield = "cameras"\nvalues = [["rgb"], ["equal:8"]]\n')
+                                     '[[axis]]\nname = "filters"\nfield = "cameras"\n'
+                                     f'values = [["rgb"], ["equal:8"], ["{REPO / "filters" / "equal04.toml"}"]]\n')
     out = tmp_path / "abl.json"
     assert main(["ablate", str(tmp_path / "a.toml"), "--out", str(out), "--cache", str(tmp_path / "cache"),
                  "--report", str(tmp_path / "abl.md")]) == 0
     res = json.loads(out.read_text())
     noise, filters = res["axes"]
     assert [p["label"] for p in noise["points"]] == ["12.0", "3000.0"]
-    assert [p["label"] for p in filters["points"]] == ["rgb", "equal:8"]
+    assert [p["label"] for p in filters["points"]] == ["rgb", "equal:8", str(REPO / "filters" / "equal04.toml")]
     quiet, loud = (p["metrics"]["sen_i"]["mean"] for p in noise["points"])
     assert quiet > 0.9 and loud < 0.5
     # the equal:8 point of the second axis is the read-noise axis's base point: rendered once, then cached
-    assert len(list((tmp_path / "cache").iterdir())) == 3
+    assert len(list((tmp_path / "cache").iterdir())) == 4
+    # a user TOML filter file is a camera like any other: its frame records the file's text
+    user = json.loads(next((tmp_path / "cache").glob("plane-as_is-equal04-*/frame.json")).read_text())
+    assert user["record"]["filter_set"]["file_text"] == (REPO / "filters" / "equal04.toml").read_text()
     text = (tmp_path / "abl.md").read_text()
     assert "## read noise (`sensor_set.read_noise_e`)" in text
     assert (tmp_path / "abl_ablation.png").stat().st_size > 10_000
