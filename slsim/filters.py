@@ -2,7 +2,7 @@
 
 A filter set is what a filter-ablation study varies: the RGB Bayer camera ("rgb"), the 8-band
 filter-wheel camera ("ms8"), N equally spaced modelled bands ("equal:N" or "equal:N:FWHM_NM",
-``slsim.spectra.equal_band_filters``), or any user set from a TOML band list (see spectra/README.md)
+``slsim.spectra.equal_bands``), or any user set from a TOML band list (see spectra/README.md)
 or a CSV of curves (first column wavelength_nm, one column per channel, provenance header).
 """
 from __future__ import annotations

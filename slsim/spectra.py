@@ -10,6 +10,7 @@ for modelled data, ``how``); see ``spectra/README.md`` for the CSV convention.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import tomllib
@@ -266,7 +267,7 @@ def load_filter_set_toml(path: str | Path) -> colour.MultiSpectralDistributions:
     return colour.MultiSpectralDistributions(values, FILTER_GRID_NM, labels=[b["name"] for b in bands], name=path.stem)
 
 
-#: The source's band (paper: 420-750 nm supercontinuum), over which equal_band_filters spreads its bands.
+#: The source's band (paper: 420-750 nm supercontinuum), over which equal_bands spreads its bands.
 EQUAL_BANDS_RANGE_NM = (420.0, 750.0)
 
 
@@ -291,7 +292,7 @@ def band_list_toml(bands: list[dict], *, how: str) -> str:
     for project-modelled bands; ``how`` says what was assumed."""
     lines = ["[provenance]", 'source = "Project filter set for ablation studies (not a real camera)"',
              'units = "transmission, fraction 0-1"', 'licence = "CC0-1.0 (project-made model)"',
-             'kind = "modelled"', f"how = {how!r}".replace("'", '"'), ""]
+             'kind = "modelled"', f"how = {json.dumps(how)}", ""]  # a JSON string is a TOML basic string
     for b in bands:
         lines += ["[[band]]", f'name = "{b["name"]}"', f"centre_nm = {b['centre_nm']:.4f}",
                   f"fwhm_nm = {b['fwhm_nm']:.4f}", f"peak = {b['peak']}", f'shape = "{b["shape"]}"', ""]
