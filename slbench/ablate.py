@@ -37,7 +37,9 @@ from slbench.suite import Suite, apply_overrides, suite_from_table
 from slsim.config import ConfigError, check_keys, read_toml
 
 __all__ = ["Axis", "Ablation", "load_ablation", "run_ablation", "plot_ablation", "write_ablation_report",
-           "PLOTTED_METRICS"]
+           "PLOTTED_METRICS", "ABLATION_FORMAT"]
+
+ABLATION_FORMAT = "slbench-ablation/1"
 
 #: The metrics of an ablation point (slbench.run.FLAT_METRICS names).
 POINT_METRICS = ("sen_d", "pre_d", "sen_i", "pre_i", "n_points", "surface_mean_mm", "surface_max_mm", "decode_s")
@@ -156,7 +158,7 @@ def run_ablation(ablation: Ablation, cache_dir: str | Path, *, progress: Progres
             points.append({"label": label, "value": value, "n_frames": len(res["frames"]),
                            "metrics": _point_metrics(res["frames"], ablation.method), "aggregate": res["aggregate"]})
         axes.append({"name": axis.name, "field": axis.field, "points": points})
-    return {"format": "slbench-ablation/1", "ablation": ablation.to_dict(), "axes": axes, "versions": _versions(),
+    return {"format": ABLATION_FORMAT, "ablation": ablation.to_dict(), "axes": axes, "versions": _versions(),
             "timings_s": {"total": time.perf_counter() - t0, "render": render_s}}
 
 

@@ -41,7 +41,7 @@ def _parser() -> argparse.ArgumentParser:
     a.add_argument("--out", type=Path, required=True, help="ablation results JSON to write")
     a.add_argument("--cache", type=Path, default=DEFAULT_CACHE, help=f"frame cache directory (default {DEFAULT_CACHE})")
     a.add_argument("--report", type=Path, default=None, help="also write a Markdown report (and its PNG beside it)")
-    rp = sub.add_parser("report", help="write the Markdown report of a results JSON")
+    rp = sub.add_parser("report", help="write the Markdown report of a results JSON (slbench run or ablate)")
     rp.add_argument("results", type=Path)
     rp.add_argument("--out", type=Path, required=True, help="report.md (its PNG is written beside it)")
     return parser
@@ -103,10 +103,16 @@ def _ablate(args) -> int:
 
 
 def _report(args) -> int:
+    from slbench.ablate import ABLATION_FORMAT, write_ablation_report
     from slbench.compare import load_results
     from slbench.report import write_report
+    from slsim.config import read_json
 
-    print(f"wrote {write_report(load_results(args.results), args.out)}")
+    data = read_json(args.results, not_found="results file not found")
+    if isinstance(data, dict) and data.get("format") == ABLATION_FORMAT:
+        print(f"wrote {write_ablation_report(data, args.out)}")
+    else:
+        print(f"wrote {write_report(load_results(args.results), args.out)}")
     return 0
 
 

@@ -62,13 +62,15 @@ def test_sensor_set_overrides_the_sensor_and_names_bad_fields(tmp_path):
 
 def test_ablation_errors_name_the_axis_point(tmp_path):
     _base(tmp_path)
-    head = 'name = "a"\nsuite = "base.toml"\n[[axis]]\nname = "x"\n'
-    cases = (('field = "cameras"\nvalues = [["equal:0"]]\n', r"axis\[0\]\.values\[0\] \(cameras = \['equal:0'\]\)"),
-             ('field = "cameras"\nvalues = [["rgb"]]\nlabels = ["a", "b"]\n', r"axis\[0\]\.labels: expected 1"),
-             ('field = "spp"\nvalues = [0]\n', r"axis\[0\]\.values\[0\].*spp: expected an integer >= 1"),
-             ('field = "sensor_set.fullwell"\nvalues = [1.0]\n', r"sensor_set\.fullwell: unknown field"))
-    for body, match in cases:
-        (tmp_path / "a.toml").write_text(head + body)
+    head = 'name = "a"\nsuite = "base.toml"\n'
+    axis = '[[axis]]\nname = "x"\n'
+    cases = (('', 'field = "cameras"\nvalues = [["equal:0"]]\n', r"axis\[0\]\.values\[0\] \(cameras = \['equal:0'\]\)"),
+             ('', 'field = "cameras"\nvalues = [["rgb"]]\nlabels = ["a", "b"]\n', r"axis\[0\]\.labels: expected 1"),
+             ('', 'field = "spp"\nvalues = [0]\n', r"axis\[0\]\.values\[0\].*spp: expected an integer >= 1"),
+             ('', 'field = "sensor_set.fullwell"\nvalues = [1.0]\n', r"sensor_set\.fullwell: unknown field"),
+             ('method = "ncut"\n', 'field = "spp"\nvalues = [1]\n', r"method: 'ncut' is not a decoder of axis 'x'"))
+    for top, body, match in cases:
+        (tmp_path / "a.toml").write_text(head + top + axis + body)
         with pytest.raises(ConfigError, match=match):
             load_ablation(tmp_path / "a.toml")
     assert main(["ablate", str(tmp_path / "a.toml"), "--out", str(tmp_path / "o.json")]) == 2
@@ -102,3 +104,6 @@ def test_ablation_runs_and_read_noise_costs_identifications(tmp_path):
     text = (tmp_path / "abl.md").read_text()
     assert "## read noise (`sensor_set.read_noise_e`)" in text
     assert (tmp_path / "abl_ablation.png").stat().st_size > 10_000
+    # slbench report takes an ablation's results too
+    assert main(["report", str(out), "--out", str(tmp_path / "again.md")]) == 0
+    assert (tmp_path / "again.md").read_text().splitlines()[0] == text.splitlines()[0]
