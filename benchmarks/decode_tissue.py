@@ -8,7 +8,9 @@ slbench frame cache (rendered there first when missing, as ``slbench run`` would
 
 Prints a table (median and max over each scene's frames) and writes
 benchmarks/results/decode_tissue.json atomically. Targets (issue 5): fast <= 50 ms, ncut <= 2 s per
-frame. Scoring (the truth set, metrics) is not timed: it is the harness's work, not the decoder's.
+frame; and the two methods' agreement (issue 5: same spots, centroids within 0.1 px for >= 99 %),
+with each method's median centroid error against the ray-cast truth (visible spots within 3 px).
+Scoring (the truth set, metrics) is not timed: it is the harness's work, not the decoder's.
 """
 import os
 
@@ -58,7 +60,8 @@ def suite_frames(name: str, camera: str, cache: Path) -> list[Path]:
 
 
 def time_frame(path: Path, method: str, runs: int) -> dict:
-    """Median over ``runs`` of each stage's seconds (decode_image's own timings, as decode_frame calls it)."""
+    """Median over ``runs`` of each stage's seconds (decode_image's own timings, as decode_frame calls it),
+    the spot count and the centroids (N, 2) px."""
     fd = read_frame(path)
     filters = filters_from_record(fd.record.get("filter_set"))
     reference = ReferencePattern.from_calibration(truth_calibration(path), filters)
@@ -68,7 +71,24 @@ def time_frame(path: Path, method: str, runs: int) -> dict:
         for _ in range(runs):
             res = decode_image(fd.image, reference, channel_scale=fd.channel_scale, method=method, filters=filters)
             rows.append(res.timings_s)
-    return {stage: float(np.median([r[stage] for r in rows])) for stage in STAGES} | {"n_spots": res.n_spots}
+    return {stage: float(np.median([r[stage] for r in rows])) for stage in STAGES} | \
+        {"n_spots": res.n_spots, "centroids_px": res.centroids_px}
+
+
+def agreement(path: Path, fast_px: np.ndarray, ncut_px: np.ndarray) -> dict:
+    """Fast vs ncut centroids (fraction of max(N_fast, N_ncut) within 0.1 px of the other method's
+    nearest) and each method's median distance to the nearest true visible spot (within 3 px)."""
+    from scipy.spatial import cKDTree
+
+    spots = read_frame(path).truth["spots"]
+    visible = np.asarray(spots["status"]) == "visible"
+    truth = np.stack([spots["u_px"], spots["v_px"]], axis=1).astype(np.float64)[visible]
+    d, _ = cKDTree(ncut_px).query(fast_px)
+    out = {"within_0p1px": float((d <= 0.1).sum() / max(len(fast_px), len(ncut_px)))}
+    for name, uv in (("fast", fast_px), ("ncut", ncut_px)):
+        e, _ = cKDTree(uv).query(truth)
+        out[f"{name}_truth_err_median_px"] = float(np.median(e[e < 3.0]))
+    return out
 
 
 def main() -> None:
@@ -86,14 +106,22 @@ def main() -> None:
     for name in SUITES:
         frames = suite_frames(name, args.camera, args.cache)
         results["suites"][name] = {}
+        centroids = {}
         for method in ("fast", "ncut"):
             per_frame = [{"frame": p.name, **time_frame(p, method, args.runs)} for p in frames]
+            centroids[method] = [f.pop("centroids_px") for f in per_frame]
             summary = {s: {"median": float(np.median([f[s] for f in per_frame])),
                            "max": float(np.max([f[s] for f in per_frame]))} for s in STAGES}
             summary["meets_target"] = bool(summary["total"]["median"] <= TARGET_S[method])
             results["suites"][name][method] = {"frames": per_frame, "summary": summary}
             print(f"{name:<14} {method:<6} {len(frames):>6} " + " ".join(
                 f"{1e3 * summary[s]['median']:>10.0f} / {1e3 * summary[s]['max']:<9.0f}" for s in STAGES), flush=True)
+        agree = [agreement(p, f, c) for p, f, c in zip(frames, centroids["fast"], centroids["ncut"], strict=True)]
+        results["suites"][name]["agreement"] = agree
+        print(f"{name:<14} fast vs ncut: centroids within 0.1 px for "
+              f"{100 * np.mean([a['within_0p1px'] for a in agree]):.1f} % (mean over frames); median error to the "
+              f"truth fast {np.median([a['fast_truth_err_median_px'] for a in agree]):.2f} px, ncut "
+              f"{np.median([a['ncut_truth_err_median_px'] for a in agree]):.2f} px", flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.out.with_name(args.out.name + ".tmp")
     tmp.write_text(json.dumps(results, indent=1) + "\n")
