@@ -388,29 +388,26 @@ def _median_spacing(uv: np.ndarray) -> float:
 def _blocks(image, uv, reach_px, block):
     """The image in block x block means (G, C) (row-major, the last partial row/column dropped),
     each block's distance to its nearest spot centre (G,) (inf beyond ``reach_px`` + a block), and
-    every (block (E,), spot (E,), distance px (E,)) pair closer than ``reach_px``."""
+    every (block (E,), spot (E,), distance px (E,)) pair closer than ``reach_px``, spot by spot, each
+    spot's blocks in raster order. All spots at once: a (N, 2n + 1, 2n + 1) window of blocks each."""
     H, W, C = image.shape
     nv, nu = H // block, W // block
     tiles = image[:nv * block, :nu * block].reshape(nv, block, nu, block, C)
     means = tiles.sum(axis=1).sum(axis=2).astype(np.float64) / block**2  # (two sums: 4x faster than mean)
     centre = (block - 1) / 2.0
     n = int(np.ceil(reach_px / block)) + 1
-    nearest = np.full((nv, nu), np.inf)
-    rows, spots, dists = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)], [np.zeros(0)]
-    for k, (u, v) in enumerate(uv):
-        bu, bv = int(u // block), int(v // block)
-        i0, i1, j0, j1 = max(bu - n, 0), min(bu + n + 1, nu), max(bv - n, 0), min(bv + n + 1, nv)
-        if i0 >= i1 or j0 >= j1:
-            continue
-        jj, ii = np.mgrid[j0:j1, i0:i1]
-        d = np.hypot(ii * block + centre - u, jj * block + centre - v)
-        np.minimum(nearest[j0:j1, i0:i1], d, out=nearest[j0:j1, i0:i1])
-        near = d < reach_px
-        rows.append((jj * nu + ii)[near])
-        spots.append(np.full(int(near.sum()), k, dtype=np.int64))
-        dists.append(d[near])
-    return (means.reshape(-1, C), nearest.ravel(), np.concatenate(rows), np.concatenate(spots),
-            np.concatenate(dists))
+    offset = np.arange(-n, n + 1)
+    u, v = uv[:, 0, None, None], uv[:, 1, None, None]
+    jj = (v // block).astype(np.int64) + offset[None, :, None]  # (N, 2n + 1, 1) block rows
+    ii = (u // block).astype(np.int64) + offset[None, None, :]  # (N, 1, 2n + 1) block columns
+    inside = (jj >= 0) & (jj < nv) & (ii >= 0) & (ii < nu)
+    d = np.hypot(ii * block + centre - u, jj * block + centre - v)
+    flat = jj * nu + ii
+    nearest = np.full(nv * nu, np.inf)
+    np.minimum.at(nearest, flat[inside], d[inside])
+    near = inside & (d < reach_px)
+    spots = np.broadcast_to(np.arange(len(uv))[:, None, None], near.shape)
+    return means.reshape(-1, C), nearest, flat[near], spots[near], d[near]
 
 
 def _segment_kernel_sums(labels, uv, knots):
