@@ -23,7 +23,8 @@ DEFAULT_CACHE = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) /
 
 
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="slbench", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="slbench", description="Benchmark suites of slsim frames: render (cached), "
+                                     "decode, reconstruct and score them; compare with a baseline; ablation sweeps.")
     sub = parser.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="render (or reuse), decode, reconstruct and score a suite")
     r.add_argument("suite", type=Path, help="suite TOML file (see benchmarks/suites/)")
