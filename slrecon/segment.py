@@ -39,7 +39,8 @@ to 0), smoothed like the paper's pre-processing (Gaussian, sigma 1 px, 7 x 7):
 
 Outputs at full resolution: labels 1..N ordered like the markers (raster order of their first
 pixel; a marker whose cluster comes out empty is skipped), centroids weighted by the un-smoothed
-channel sum above the spot's mask level, the spot colour (see ``Segmentation``). The image is
+channel sum above half the spot's height (``CENTROID_FRACTION``: on tissue the halos of touching
+spots make the segment edges, where methods differ, carry light), the spot colour (see ``Segmentation``). The image is
 processed in float32, the intensity in float64.
 
 Defaults were checked on slsim's demo frame (plane at 100 mm, 8 bands, 127 spots whose peak
@@ -68,6 +69,7 @@ __all__ = ["Segmentation", "SegmentationWarning", "SEGMENT_METHODS", "segment", 
 
 _EIGH_DENSE_MAX = 1500      # graph components up to this many nodes use dense LAPACK (~0.3 s at 1500, one core)
 _EIGH_DENSE_K_RATIO = 16     # ... and larger ones when K >= nodes / 16: a big block converges slowly there
+CENTROID_FRACTION = 0.5  # a spot's centroid is taken over its pixels above half its height (FWHM centroid)
 BRIGHT_BACKGROUND_FRACTION = 0.9  # median above this fraction of the maximum: a flat bright image, no spots
 _MAX_EMBEDDING_BYTES = 2**29  # (nodes x K) float64 embedding above 512 MiB: ncut falls back to watershed
 _MAX_BLOCK_NODES = 40000      # ... and so does a graph component this large that needs eigenvectors
@@ -119,8 +121,9 @@ class Foreground:
     s_smooth : (h, w) float64 smoothed, clamped to >= floor; markers : (h, w) int32 maxima 1..K;
     marker_rc : (K, 2) int row/col (crop) of one pixel per marker (nearest its plateau centroid);
     maxima_rc : (K, 2) float64 plateau centroids (crop); basins : (h, w) int32 watershed labels;
-    mask : (h, w) bool; level : (K,) mask threshold of each marker's spot; background, h, floor :
-    scalars of s (image units).
+    mask : (h, w) bool; level : (K,) mask threshold of each marker's spot; centroid_level : (K,) the
+    level above which a spot's pixels weigh in its centroid; background, h, floor : scalars of s
+    (image units).
     """
 
     crop: tuple[int, int, int, int]
@@ -133,6 +136,7 @@ class Foreground:
     basins: np.ndarray
     mask: np.ndarray
     level: np.ndarray
+    centroid_level: np.ndarray
     background: float
     h: float
     floor: float
@@ -259,6 +263,7 @@ def find_foreground(image: np.ndarray, *, smooth_sigma: float = 1.0, ksize: int 
     basins = watershed(-s_c, markers, mask=s_c > floor).astype(np.int32)
     peak = s_c[marker_rc[:, 0], marker_rc[:, 1]]  # a plateau's pixels are equal (to rounding)
     level = np.concatenate([[np.inf], background + mask_fraction * (peak - background)])
+    centroid_level = background + max(CENTROID_FRACTION, mask_fraction) * (peak - background)
     mask = (basins > 0) & (s_c >= level[basins])
     pieces, _ = ndi.label(mask, structure=_CONN8)
     keep = np.zeros(pieces.max() + 1, dtype=bool)
@@ -268,7 +273,8 @@ def find_foreground(image: np.ndarray, *, smooth_sigma: float = 1.0, ksize: int 
     basins = np.where(mask, basins, 0).astype(np.int32)
     return Foreground(crop=(int(r0), int(r1), int(c0), int(c1)), image=img[r0:r1, c0:c1], s=s_full[r0:r1, c0:c1],
                       s_smooth=s_c, markers=markers, marker_rc=marker_rc, maxima_rc=maxima_rc, basins=basins,
-                      mask=mask, level=level[1:], background=background, h=h, floor=floor)
+                      mask=mask, level=level[1:], centroid_level=centroid_level, background=background, h=h,
+                      floor=floor)
 
 
 def _empty(image: np.ndarray, method: str, n_maxima: int = 0) -> Segmentation:
@@ -291,11 +297,12 @@ def _finalise(fg: Foreground, labels_crop: np.ndarray, full_shape: tuple[int, in
     n = int(present.sum())
     r0, _, c0, _ = fg.crop
     width = labels_crop.shape[1]
-    # Centroid weights: the un-smoothed intensity above the spot's own mask level. They fall to 0 at
-    # the mask edge, so the pixel staircase of the edge does not bias the centroid, and a background
-    # pedestal does not pull it towards the mask's geometric centre.
+    # Centroid weights: the un-smoothed intensity above the spot's half maximum (CENTROID_FRACTION).
+    # They fall to 0 inside the mask, so neither the mask's pixel staircase nor where two methods cut
+    # between touching spots moves the centroid, and neighbours' halos (subsurface light) and a
+    # background pedestal do not pull it off the beam's centre.
     s = fg.s.ravel()[idx]
-    w = np.maximum(s - fg.level[raw - 1], 0.0)
+    w = np.maximum(s - fg.centroid_level[raw - 1], 0.0)
     rr, cc = np.divmod(idx, width)
     total = np.bincount(which, w, minlength=n + 1)[1:]
     flat = total <= 0  # no pixel above the level (a cluster on another spot's flank): plain mean
