@@ -33,6 +33,7 @@ import time
 from pathlib import Path
 
 from slsim.dataset import run_sweep
+from slsim.frame import write_file_atomic
 from slsim.sweep import load_sweep, sweep_from_dict
 
 REPO = Path(__file__).resolve().parents[1]
@@ -136,8 +137,7 @@ def main() -> None:
               "command": f"python benchmarks/dataset_throughput.py --big-frames {args.big_frames} "
                          f"--repeats {args.repeats} --small-repeats {args.small_repeats}",
               "rows": rows, "scaling": scaling}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1))
+    write_file_atomic(args.out, json.dumps(result, indent=1))
     print(f"wrote {args.out}")
 
 

@@ -37,6 +37,7 @@ from slrecon.decode import decode_image
 from slrecon.filters import filters_from_record
 from slrecon.io import read_frame
 from slrecon.reference import ReferencePattern
+from slsim.frame import write_file_atomic
 
 cv2.setNumThreads(1)
 TARGET_S = {"fast": 0.050, "ncut": 2.0}
@@ -122,10 +123,7 @@ def main() -> None:
               f"{100 * np.mean([a['within_0p1px'] for a in agree]):.1f} % (mean over frames); median error to the "
               f"truth fast {np.median([a['fast_truth_err_median_px'] for a in agree]):.2f} px, ncut "
               f"{np.median([a['ncut_truth_err_median_px'] for a in agree]):.2f} px", flush=True)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_name(args.out.name + ".tmp")
-    tmp.write_text(json.dumps(results, indent=1) + "\n")
-    tmp.replace(args.out)
+    write_file_atomic(args.out, json.dumps(results, indent=1) + "\n")
     print(f"targets: fast <= {1e3 * TARGET_S['fast']:.0f} ms, ncut <= {TARGET_S['ncut']:.0f} s (total, median)")
     print(f"wrote {args.out}")
 

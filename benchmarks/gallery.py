@@ -15,6 +15,7 @@ import numpy as np
 from slsim import backend, preview
 from slsim.camera import CameraConfig
 from slsim.filters import load_filter_set
+from slsim.frame import write_file_atomic
 from slsim.projector import Projector
 from slsim.scene import load_scene
 from slsim.settings import RenderSettings
@@ -54,8 +55,8 @@ def main() -> None:
     fig.tight_layout()
     RESULTS.mkdir(exist_ok=True)
     fig.savefig(RESULTS / "gallery.png", dpi=90)
-    (RESULTS / "gallery.json").write_text(json.dumps({"camera": [CAMERA.width_px, CAMERA.height_px], "spp": 8,
-                                                      "render_time_s": timings}, indent=1))
+    write_file_atomic(RESULTS / "gallery.json", json.dumps({"camera": [CAMERA.width_px, CAMERA.height_px], "spp": 8,
+                                                            "render_time_s": timings}, indent=1))
     print(f"wrote {RESULTS / 'gallery.png'}")
 
 

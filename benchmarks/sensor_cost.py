@@ -32,6 +32,7 @@ import numpy as np
 
 from slsim import sensor
 from slsim.camera import CameraConfig
+from slsim.frame import write_file_atomic
 
 REPO = Path(__file__).resolve().parents[1]
 SHAPE = (768, 1024, 8)
@@ -116,10 +117,7 @@ def main() -> None:
               f"{os.cpu_count()} cores", "python": platform.python_version(), "numpy": np.__version__,
               "date": time.strftime("%Y-%m-%d"), "threads": sensor.THREADS, "load_average_before": load_before[0],
               "load_average_after": load_after[0], "frame": list(SHAPE), "target_ms": TARGET_MS, "rows": rows}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(result, indent=1))
-    tmp.replace(args.out)
+    write_file_atomic(args.out, json.dumps(result, indent=1))
     print(f"wrote {args.out}")
 
 

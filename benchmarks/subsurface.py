@@ -27,6 +27,7 @@ from slsim import backend
 from slsim.camera import CameraConfig
 from slsim.diffusion import energy_radius_mm
 from slsim.filters import load_filter_set
+from slsim.frame import write_file_atomic
 from slsim.projector import N_FIBRES, Projector, ProjectorConfig
 from slsim.scene import load_scene, scene_from_dict
 from slsim.settings import RenderSettings
@@ -200,8 +201,7 @@ def main() -> None:
         result.update(frame_cost=cost, volumetric_matched_noise_s=matched_s, diffusion_speedup_matched_noise=speedup)
     result.update(machine=platform.platform(), variant=variant, quick=q,
                   peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
-    RESULTS.mkdir(exist_ok=True)
-    (RESULTS / name).write_text(json.dumps(result, indent=1))
+    write_file_atomic(RESULTS / name, json.dumps(result, indent=1))
     print(f"wrote {RESULTS / name}")
 
 

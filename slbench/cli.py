@@ -16,10 +16,20 @@ from pathlib import Path
 
 from slsim.backend import BackendError
 from slsim.config import ConfigError
+from slsim.frame import write_file_atomic
 from slrecon.decode import DecodeError
 from slrecon.io import FrameReadError
 
 DEFAULT_CACHE = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "slbench" / "frames"
+
+
+def _add_run_outputs(parser: argparse.ArgumentParser, out_help: str) -> None:
+    """--out, --cache and --report: what ``run`` and ``ablate`` write and where their frames are cached."""
+    parser.add_argument("--out", type=Path, required=True, help=out_help)
+    parser.add_argument("--cache", type=Path, default=DEFAULT_CACHE,
+                        help=f"frame cache directory (default {DEFAULT_CACHE})")
+    parser.add_argument("--report", type=Path, default=None,
+                        help="also write a Markdown report (and its PNGs beside it)")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -28,9 +38,7 @@ def _parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="render (or reuse), decode, reconstruct and score a suite")
     r.add_argument("suite", type=Path, help="suite TOML file (see benchmarks/suites/)")
-    r.add_argument("--out", type=Path, required=True, help="results JSON to write")
-    r.add_argument("--cache", type=Path, default=DEFAULT_CACHE, help=f"frame cache directory (default {DEFAULT_CACHE})")
-    r.add_argument("--report", type=Path, default=None, help="also write a Markdown report (and its PNG beside it)")
+    _add_run_outputs(r, "results JSON to write")
     c = sub.add_parser("compare", help="compare results with a baseline; exit 1 on a regression")
     c.add_argument("results", type=Path)
     c.add_argument("baseline", type=Path)
@@ -39,9 +47,7 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("--all", action="store_true", help="print every compared value, not only the changes")
     a = sub.add_parser("ablate", help="sweep a base suite's fields one at a time and plot the scores (slbench.ablate)")
     a.add_argument("ablation", type=Path, help="ablation TOML file (see benchmarks/ablations/)")
-    a.add_argument("--out", type=Path, required=True, help="ablation results JSON to write")
-    a.add_argument("--cache", type=Path, default=DEFAULT_CACHE, help=f"frame cache directory (default {DEFAULT_CACHE})")
-    a.add_argument("--report", type=Path, default=None, help="also write a Markdown report (and its PNG beside it)")
+    _add_run_outputs(a, "ablation results JSON to write")
     rp = sub.add_parser("report", help="write the Markdown report of a results JSON (slbench run or ablate)")
     rp.add_argument("results", type=Path)
     rp.add_argument("--out", type=Path, required=True, help="report.md (its PNG is written beside it)")
@@ -50,10 +56,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def _write_json(path: Path, results: dict) -> None:
     """Write atomically: a run stopped half-way leaves no half-written results."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(results, indent=1) + "\n")
-    tmp.replace(path)
+    write_file_atomic(path, json.dumps(results, indent=1) + "\n")
 
 
 def _run(args) -> int:

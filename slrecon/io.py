@@ -35,8 +35,6 @@ sample order (R, G, B, A) is the band order.
 """
 from __future__ import annotations
 
-import os
-import tempfile
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,7 +45,7 @@ import numpy as np
 from slrecon.filters import FilterCurves
 from slrecon.geometry import Calibration, CalibrationError
 from slsim.config import read_json
-from slsim.frame import FRAME_FORMAT, FRAME_VERSION, write_dir_atomic
+from slsim.frame import FRAME_FORMAT, FRAME_VERSION, write_dir_atomic, write_file_atomic
 
 __all__ = ["FrameData", "FrameReadError", "read_frame", "read_image", "IMAGE_SUFFIXES", "calibration_from_meta",
            "write_dir_atomic", "write_file_atomic"]
@@ -213,19 +211,3 @@ def read_image(path, filters: FilterCurves, *, black_level_dn: float = 0.0) -> F
     image = raw.astype(np.float32) - np.float32(black_level_dn)
     return FrameData(path=path, image=image, channel_scale=np.ones(len(names)), channels=tuple(names), source="file",
                      meta={}, truth=None)
-
-
-def write_file_atomic(path, text: str) -> Path:
-    """Write a text file atomically (temporary file in the same directory, then os.replace)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path

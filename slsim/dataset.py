@@ -66,7 +66,7 @@ from typing import TYPE_CHECKING, Callable, Iterator, Sequence, TextIO
 import numpy as np
 
 from slsim.config import ConfigError
-from slsim.frame import OPTIONAL_ARRAYS, Frame
+from slsim.frame import OPTIONAL_ARRAYS, Frame, write_file_atomic
 
 if TYPE_CHECKING:
     from slsim.sweep import Sweep
@@ -118,12 +118,6 @@ def _attributes_digest(attrs: dict) -> str:
 def _frame_digest(checksums: dict[str, str]) -> str:
     """One checksum per frame (the manifest's): over the per-array and attribute checksums."""
     return _json_digest(checksums)
-
-
-def _write_json_atomic(path: Path, value) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}-{uuid.uuid4().hex[:8]}")
-    tmp.write_text(json.dumps(value, indent=1))
-    os.replace(tmp, path)
 
 
 def _read_attributes(group_dir: Path) -> dict:
@@ -403,7 +397,7 @@ def consolidate(store: str | Path) -> dict:
     manifest = {"frames_total": frames_total, "complete": len(entries) - failed, "failed": failed,
                 "missing": missing, "updated_utc": _utc_now(), "frames": entries}
     meta["attributes"]["manifest"] = manifest
-    _write_json_atomic(path, meta)
+    write_file_atomic(path, json.dumps(meta, indent=1))
     return manifest
 
 

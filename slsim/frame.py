@@ -84,6 +84,23 @@ def _write_csv(path: Path, table: dict[str, np.ndarray]) -> None:
             writer.writerow([f"{v:.6f}" if isinstance(v, (float, np.floating)) else v for v in row])
 
 
+def write_file_atomic(path: str | Path, text: str) -> Path:
+    """Write a text file atomically (temporary file in the same directory, then os.replace), so a
+    reader never sees it half-written and a failed write leaves the old file intact."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
 def write_dir_atomic(out_dir: str | Path, writer: Callable[[Path], None], *, overwrite: bool = False) -> Path:
     """Create ``out_dir`` atomically: ``writer(tmp)`` fills a temporary sibling directory, which is
     renamed into place only when complete, so a failure never leaves a partial directory (and an
