@@ -62,23 +62,18 @@ class Progress:
         self.stream.flush()
 
 
-def _camera_record(spec: str) -> dict:
-    """What identifies a camera's filter set: its spec, and a filter file's text (an edit changes the hash)."""
-    return {"spec": spec} if spec in ("rgb", "ms8") or spec.startswith("equal:") else \
-        {"spec": spec, "file_text": Path(spec).read_text()}
-
-
 def frame_config(suite: Suite, scene: SceneSpec, pose: Pose, camera: str, seed: int) -> dict:
     """Everything that determines a frame's pixels and truth (JSON-ready; hashed for the cache key)."""
     from importlib import metadata
 
     from slsim.camera import CameraConfig, load_camera_geometry
+    from slsim.filters import filter_record
 
     size = {k: v for k, v in (("width_px", suite.width_px), ("height_px", suite.height_px)) if v is not None}
     geometry = load_camera_geometry(suite.sensor, **size) if suite.sensor else CameraConfig(**size)
     return {"scene": apply_overrides(scene.table, pose.overrides, source=str(suite.source), field="pose.set"),
             "pose": {k: v for k, v in pose.to_dict().items() if k not in ("name", "set")},
-            "camera": geometry.to_dict(), "filter_set": _camera_record(camera),
+            "camera": geometry.to_dict(), "filter_set": filter_record(camera),
             "sensor": None if suite.sensor is None else asdict(suite.sensor_config()),
             "exposure_ms": suite.exposure_ms, "spp": suite.spp, "seed": seed,
             "slsim": metadata.version("slsim")}

@@ -23,7 +23,7 @@ from dataclasses import asdict
 import numpy as np
 
 from slrecon.metrics import DecodeMetrics, decode_metrics
-from slrecon.reconstruct import surface_error
+from slrecon.reconstruct import surface_error_of
 
 __all__ = ["decode_scores", "metrics_dict", "rigid_icp", "surface_scores", "MIN_ICP_POINTS"]
 
@@ -70,10 +70,17 @@ def rigid_icp(points_mm, mesh, *, max_iterations: int = 50, tol: float = 1e-9) -
     return T, p
 
 
-def _errors(points: np.ndarray, mesh) -> dict:
-    e = asdict(surface_error(points, mesh))
+def _errors(distances_mm: np.ndarray) -> dict:
+    e = asdict(surface_error_of(distances_mm))
     return {"n": e["n"], "mean_mm": e["mean_mm"], "std_mm": e["std_mm"], "max_mm": e["max_mm"],
             "median_mm": e["median_mm"], "rms_mm": e["rms_mm"]}
+
+
+def _distances(points: np.ndarray, mesh) -> np.ndarray:
+    """(N,) distance (mm) of each point to the mesh."""
+    import trimesh
+
+    return trimesh.proximity.closest_point(mesh, points)[1] if len(points) else np.zeros(0)
 
 
 def surface_scores(points_mm, mesh, *, per_point: bool = False) -> dict:
@@ -82,20 +89,18 @@ def surface_scores(points_mm, mesh, *, per_point: bool = False) -> dict:
     rms_mm (NaN without points; "icp" NaN with fewer than MIN_ICP_POINTS). With ``per_point`` also
     "points": {"xyz_mm": (N, 3) the points as reconstructed, "icp_error_mm": (N,) each one's distance
     to the mesh after ICP (NaN without ICP)} for error maps (the paper's Fig. 6)."""
-    import trimesh
-
     p = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
-    out = {"true_pose": _errors(p, mesh)}
+    out = {"true_pose": _errors(_distances(p, mesh))}
     if len(p) < MIN_ICP_POINTS:
-        out["icp"] = {**_errors(p[:0], mesh), "n": len(p)}
+        out["icp"] = {**_errors(np.zeros(0)), "n": len(p)}
         out["icp_translation_mm"] = out["icp_rotation_deg"] = float("nan")
         if per_point:
             out["points"] = {"xyz_mm": np.round(p, 4).tolist(), "icp_error_mm": [float("nan")] * len(p)}
         return out
     matrix, moved = rigid_icp(p, mesh)
-    out["icp"] = _errors(moved, mesh)
+    distance_mm = _distances(moved, mesh)
+    out["icp"] = _errors(distance_mm)
     if per_point:
-        _, distance_mm, _ = trimesh.proximity.closest_point(mesh, moved)
         out["points"] = {"xyz_mm": np.round(p, 4).tolist(), "icp_error_mm": np.round(distance_mm, 5).tolist()}
     out["icp_translation_mm"] = float(np.linalg.norm(matrix[:3, 3]))
     cos = np.clip((np.trace(matrix[:3, :3]) - 1) / 2, -1.0, 1.0)

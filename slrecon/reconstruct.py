@@ -39,7 +39,8 @@ from slrecon.io import FrameData, FrameReadError, read_frame, write_dir_atomic
 from slrecon.reference import DEFAULT_PLANE_Z_MM
 
 __all__ = ["ReconstructOptions", "Reconstruction", "SurfaceError", "REJECT_REASONS", "triangulate_spots",
-           "surface_mesh", "ply_text", "points_csv", "surface_error", "reconstruct_frame", "write_reconstruction"]
+           "surface_mesh", "ply_text", "points_csv", "surface_error", "surface_error_of", "reconstruct_frame",
+           "write_reconstruction"]
 
 #: Why a spot gave no point (``Reconstruction.rejected_reason`` values).
 REJECT_REASONS = ("no_fibre", "unknown_fibre", "residual", "behind")
@@ -184,9 +185,14 @@ def surface_error(points_mm, mesh) -> SurfaceError:
 
     m = trimesh.load(mesh, force="mesh") if isinstance(mesh, (str, Path)) else mesh
     p = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
-    if not len(p):
+    return surface_error_of(trimesh.proximity.closest_point(m, p)[1] if len(p) else np.zeros(0))
+
+
+def surface_error_of(distances_mm) -> SurfaceError:
+    """The statistics of point-to-surface distances (N,) mm (NaN without points)."""
+    d = np.asarray(distances_mm, dtype=np.float64).ravel()
+    if not len(d):
         return SurfaceError(n=0, mean_mm=np.nan, std_mm=np.nan, median_mm=np.nan, rms_mm=np.nan, max_mm=np.nan)
-    _, d, _ = trimesh.proximity.closest_point(m, p)
     return SurfaceError(n=len(d), mean_mm=float(d.mean()), std_mm=float(d.std()), median_mm=float(np.median(d)),
                         rms_mm=float(np.sqrt(np.mean(d**2))), max_mm=float(d.max()))
 

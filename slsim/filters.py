@@ -80,6 +80,17 @@ def equal_bands_toml(spec: str) -> str:
     return spectra.band_list_toml(bands, how=how)
 
 
+def filter_record(spec: str) -> dict:
+    """What a frame records of its filter set (and what identifies it, e.g. in slbench's cache key):
+    {"spec"} for a shipped set; else also the file's text ("file_text") and its suffix ("file_suffix"),
+    so the frame can be decoded (slrecon) and rerendered without the file; "equal:N" sets record their TOML."""
+    if spec in BUILTIN_FILTER_SETS:
+        return {"spec": spec}
+    if spec.startswith("equal:"):
+        return {"spec": spec, "file_text": equal_bands_toml(spec), "file_suffix": ".toml"}
+    return {"spec": spec, "file_text": Path(spec).read_text(), "file_suffix": Path(spec).suffix}
+
+
 def load_filter_set(spec: str) -> FilterSet:
     """"rgb", "ms8", "equal:N[:FWHM_NM]", or a path to a ``.toml`` band list / ``.csv`` curve file -> FilterSet.
 

@@ -18,7 +18,7 @@ from slsim import backend, bayer, preview, shapes, spectra
 from slsim import sensor as sensor_model
 from slsim.camera import CameraConfig
 from slsim.config import ConfigError, read_toml
-from slsim.filters import FilterSet, equal_bands_toml, load_filter_set
+from slsim.filters import FilterSet, filter_record, load_filter_set
 from slsim.frame import ELECTRON_UNITS, RADIANCE_UNITS, Frame, save_frame
 from slsim.projector import Projector, ProjectorConfig
 from slsim.sensor import SensorConfig
@@ -41,17 +41,6 @@ def _versions() -> dict[str, str]:
     found["python"] = platform.python_version()
     found["spectra_sha256sums"] = hashlib.sha256((spectra.SPECTRA_DIR / "SHA256SUMS").read_bytes()).hexdigest()
     return found
-
-
-def _filter_record(filter_set: FilterSet) -> dict:
-    """{"spec"} for a shipped set; else also the file's text ("file_text") and its suffix ("file_suffix"),
-    so a frame can be decoded (slrecon) and rerendered without the file; "equal:N" sets record their TOML."""
-    if filter_set.spec in ("rgb", "ms8"):
-        return {"spec": filter_set.spec}
-    if filter_set.spec.startswith("equal:"):
-        return {"spec": filter_set.spec, "file_text": equal_bands_toml(filter_set.spec), "file_suffix": ".toml"}
-    return {"spec": filter_set.spec, "file_text": Path(filter_set.spec).read_text(),
-            "file_suffix": Path(filter_set.spec).suffix}
 
 
 def _filter_from_record(record: dict) -> FilterSet:
@@ -115,7 +104,7 @@ def make_frame(scene: Scene, camera: CameraConfig, filter_set: FilterSet, projec
     _, spots, pixels = truths[0]
     record = {
         "record_version": RECORD_VERSION, "variant": chosen, "versions": _versions(),
-        "scene": scene.record, "camera": camera.to_dict(), "filter_set": _filter_record(filter_set),
+        "scene": scene.record, "camera": camera.to_dict(), "filter_set": filter_record(filter_set.spec),
         "projector": projector.config.to_dict(), "render": settings.to_dict(), "capture": capture.to_dict(),
         "sensor": None if sensor is None else asdict(sensor), "exposure_s": exposure_s,
         "white_image": white_image,
