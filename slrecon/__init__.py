@@ -24,6 +24,8 @@ Stages (one module each; numpy in, numpy out, inputs never modified):
 ``reconstruct`` triangulation of identified spots, rejection by ray-ray residual, PLY/CSV/mesh output
 ``cli``         ``slrecon decode | calibrate | reconstruct | truth-calib`` (``python -m slrecon.cli``)
 ``synthetic_pattern``  probe-like calibrations and exact spot positions on planes/spheres, for tests
+``_kernels``    compiled inner loops (Cython, built by ``pip install``): halo sums, stack alignment,
+                polyline distances, H-maxima reconstruction, watershed
 
 Typical use on an (H, W, C) float image::
 
@@ -40,6 +42,11 @@ A whole frame::
     res = decode_frame("out/demo", method="ncut")   # or "fast" (watershed)
     res.identification.fibre_id, res.identification.confidence, res.metrics  # metrics: with slsim truth
 """
+try:
+    import slrecon._kernels  # noqa: F401  (compiled with the package)
+except ImportError as err:  # a source tree that was never installed
+    raise ImportError("slrecon._kernels is not built: install the package (`make test`, or "
+                      "`pip install -e .`, which compiles slrecon/_kernels.pyx with Cython)") from err
 from slrecon.preprocess import colour_vectors, remove_specular, smooth, spectral_angle
 from slrecon.segment import SEGMENT_METHODS, Segmentation, SegmentationWarning
 from slrecon.segment import segment as segment_spots

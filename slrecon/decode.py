@@ -59,7 +59,8 @@ from slrecon.geometry import Calibration
 from slrecon.identify import STAGES, Identification, IdentifyOptions, identify
 from slrecon.io import FrameData, calibration_from_meta, read_frame, write_dir_atomic
 from slrecon.metrics import DecodeMetrics, DetectionMatch, countable_fibres, decode_metrics
-from slrecon.preprocess import _finite, channel_sum, colour_vectors, remove_specular, spot_halos
+from slrecon.preprocess import (_finite, channel_sum, colour_vectors, fit_halos, labelled_pixels, remove_specular,
+                                segment_sums)
 from slrecon.reference import DEFAULT_PLANE_Z_MM, ReferencePattern
 from slrecon.segment import segment
 from slrecon.wavelength import WavelengthLUT
@@ -97,27 +98,32 @@ class DecodeResult:
     metrics: DecodeMetrics | None = None
     match: DetectionMatch | None = None
     info: dict = field(default_factory=dict)
-    display: np.ndarray | None = None  # (H, W, C) channel-scaled image for the figure
+    image: np.ndarray | None = None   # (H, W, C) float32 the pre-processed image (highlights removed)
+    channel_scale: np.ndarray | None = None  # (C,) the factors colours were taken with
     halo_fraction: np.ndarray | None = None  # (N,) |neighbours' halo| / |own light| (None: halo=False)
 
     @property
     def n_spots(self) -> int:
         return len(self.centroids_px)
 
+    @property
+    def display(self) -> np.ndarray | None:
+        """(H, W, C) the channel-scaled image, for the figure (computed on demand)."""
+        if self.image is None:
+            return None
+        scale = np.ones(self.image.shape[2]) if self.channel_scale is None else self.channel_scale
+        return self.image * np.asarray(scale, dtype=np.float32)[None, None, :]
 
-def _spot_colours(image, labels, n, scale):
-    """(colour (n, C), sigma (n,)) from the segment labels (module docstring)."""
-    C = image.shape[2]
-    lab = labels.ravel()
-    m = lab > 0
-    x = image.reshape(-1, C)[m].astype(np.float64) * scale[None, :]
-    k = lab[m] - 1
-    S = np.zeros((n, C))
-    np.add.at(S, k, x)
-    col = colour_vectors(S)
-    perp = x - np.einsum("ij,ij->i", x, col[k])[:, None] * col[k]
-    var = np.bincount(k, np.sum(perp**2, axis=1), minlength=n)
-    norm = np.linalg.norm(S, axis=1)
+
+def _spot_colours(owner, pixels, sums, scale):
+    """(colour (n, C), sigma (n,)) from the segments' pixels (``labelled_pixels``) and sums
+    (module docstring), each channel multiplied by ``scale``."""
+    x = pixels * scale[None, :]
+    col = colour_vectors(sums * scale[None, :])
+    c = col[owner]
+    perp = x - np.einsum("ij,ij->i", x, c)[:, None] * c
+    var = np.bincount(owner, np.einsum("ij,ij->i", perp, perp), minlength=len(sums))
+    norm = np.linalg.norm(sums * scale[None, :], axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         sigma = np.where(norm > 0, np.sqrt(var) / norm, np.pi / 2)
     return col, sigma
@@ -131,12 +137,12 @@ def _halo_info(halo_fraction) -> dict:
             "halo_fraction_p90": float(np.quantile(halo_fraction, 0.9))}
 
 
-def _effective_noise_k(img: np.ndarray, noise_k: float = 5.0, real_k: float = 4.0) -> float:
-    """``noise_k`` corrected for correlated noise (module docstring)."""
+def _effective_noise_k(intensity: np.ndarray, noise_k: float = 5.0, real_k: float = 4.0) -> float:
+    """``noise_k`` corrected for correlated noise (module docstring); intensity : (H, W) channel sum."""
     from slrecon.preprocess import _blur
     from slrecon.segment import _noise_sigma, _smoothing_gain
 
-    s = np.maximum(channel_sum(img), 0.0)
+    s = np.maximum(intensity, 0.0)
     step = max(1, int(np.sqrt(s.size / 65536)))
     white = _noise_sigma(s, step) * _smoothing_gain(1.0, 7)
     sm = _blur(s, 1.0, 7)[::step, ::step]
@@ -179,17 +185,24 @@ def decode_image(image: np.ndarray, reference: ReferencePattern, *, channel_scal
         scale = np.asarray(channel_scale, dtype=np.float64).ravel()
         if scale.size != C or not np.all(np.isfinite(scale) & (scale > 0)):
             raise DecodeError(f"channel_scale: expected {C} finite values > 0 (one per channel), got {scale.tolist()}")
-    img = _finite(image.astype(np.float32, copy=False), where="decode_image")
     timings = {}
     t0 = time.perf_counter()
+    img = image.astype(np.float32, copy=False)
+    s = channel_sum(img)  # the intensity, computed once for every stage
+    if not np.isfinite(s).all():
+        img = _finite(img, where="decode_image", intensity=s)
+        s = channel_sum(img)
     if specular and C >= 3:  # with fewer channels colour cannot tell a highlight from a spot
-        img, _ = remove_specular(img)
+        img, highlight = remove_specular(img, intensity=s)
+        if highlight.any():
+            s = s.copy()
+            s[highlight] = channel_sum(img[highlight][None])[0]
     t1 = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         options = dict(segment_options or {})
-        options.setdefault("noise_k", _effective_noise_k(img))
-        seg = segment(img, method=seg_method, **options)
+        options.setdefault("noise_k", _effective_noise_k(s))
+        seg = segment(img, method=seg_method, intensity=s, **options)
     seg_warnings = [str(w.message) for w in caught]
     t2 = time.perf_counter()
     labels = seg.labels
@@ -205,11 +218,12 @@ def decode_image(image: np.ndarray, reference: ReferencePattern, *, channel_scal
         labels = new[labels]
     n = int(keep.sum())
     uv = seg.centroids_px[keep]
-    col, sig = _spot_colours(img, labels, n, scale)
-    scaled = img * scale.astype(np.float32)[None, None, :]
+    owner, pixels = labelled_pixels(img, labels)
+    sums, spot_area = segment_sums(owner, pixels, n)
+    col, sig = _spot_colours(owner, pixels, sums, scale)
     halo_fraction = None
-    if halo and n >= 2:
-        halos = spot_halos(scaled, labels, uv)
+    if halo and n >= 2:  # the halo model is linear in each channel: fitted unscaled, then scaled
+        halos = fit_halos(img, labels, uv, sums, spot_area).scaled(scale)
         col = colour_vectors(halos.own)
         halo_fraction = halos.halo_fraction
         sig = np.minimum(np.hypot(sig, HALO_MODEL_ERROR * halo_fraction), np.pi / 2)
@@ -231,7 +245,7 @@ def decode_image(image: np.ndarray, reference: ReferencePattern, *, channel_scal
                         info={"segment_method": seg_method, "segment_warnings": seg_warnings,
                               "segment_noise_k": float(options["noise_k"]),
                               "n_maxima": int(seg.n_maxima), **_halo_info(halo_fraction)},
-                        display=scaled, halo_fraction=halo_fraction)
+                        image=img, channel_scale=scale, halo_fraction=halo_fraction)
 
 
 def decode_frame(frame, *, method: str = "ncut", filters: FilterCurves | None = None,

@@ -43,6 +43,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from slrecon._kernels import polyline_distance
 from slsim.config import read_json
 
 __all__ = ["Calibration", "CalibrationError", "DEFAULT_Z_RANGE_MM", "CALIBRATION_FORMAT", "CALIBRATION_VERSION",
@@ -285,31 +286,13 @@ class Calibration:
             e = chord / length[:, None]
         along = np.einsum("fsk,fk->fs", lines - lines[:, :1], e)  # (F, S) vertex positions along the chord
         windowed = np.isfinite(along).all(axis=1) & (length > 0) & np.all(np.diff(along, axis=1) > 0, axis=1)
-        p = np.einsum("nfk,fk->nf", uv[:, None, :] - lines[None, :, 0], np.where(windowed[:, None], e, 0.0))
-        first = np.clip((along[None, :, :] <= p[:, :, None]).sum(axis=2) - 1 - EPIPOLAR_WINDOW, 0,
-                        max(S - 2 - 2 * EPIPOLAR_WINDOW, 0))
-        width = min(2 * EPIPOLAR_WINDOW + 1, S - 1)
-        if not windowed.all():  # rare: search every curve whole
-            first[:] = 0
-            width = S - 1
-        seg = first[:, :, None] + np.arange(width)  # (N, F, W) segment indices
-        fi = np.arange(F)[None, :, None]
-        a, b = lines[fi, seg], lines[fi, seg + 1]  # (N, F, W, 2)
-        ab = b - a
-        len2 = np.einsum("nfwk,nfwk->nfw", ab, ab)
-        ok = np.isfinite(len2)
-        len2 = np.where(ok & (len2 > 0), len2, 1.0)
-        ap = uv[:, None, None, :] - a
-        t = np.clip(np.einsum("nfwk,nfwk->nfw", ap, np.nan_to_num(ab)) / len2, 0.0, 1.0)
-        d2 = np.sum((ap - t[..., None] * ab) ** 2, axis=-1)
-        d2 = np.where(ok, d2, np.inf)
-        w = np.argmin(d2, axis=2)[..., None]  # (N, F, 1)
-        dist = np.sqrt(np.take_along_axis(d2, w, axis=2)[..., 0])
+        window = EPIPOLAR_WINDOW if windowed.all() else -1  # rare: search every curve whole
+        dist, seg, t = polyline_distance(uv, np.ascontiguousarray(lines, dtype=np.float64),
+                                         np.ascontiguousarray(np.where(windowed[:, None], along, 0.0)),
+                                         np.ascontiguousarray(np.where(windowed[:, None], e, 0.0)), window)
         if not return_depth:
             return dist
-        s_best = np.take_along_axis(seg, w, axis=2)[..., 0]
-        tt = np.take_along_axis(t, w, axis=2)[..., 0]
-        inv = (1.0 / z[s_best]) * (1 - tt) + (1.0 / z[s_best + 1]) * tt
+        inv = (1.0 / z[seg]) * (1 - t) + (1.0 / z[seg + 1]) * t
         return dist, 1.0 / inv
 
     def triangulate(self, uv, fibres, *, return_ranges: bool = False):

@@ -64,6 +64,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy.spatial import Delaunay, QhullError
 
+from slrecon._kernels import stack_alignment
 from slrecon.geometry import DEFAULT_Z_RANGE_MM
 from slrecon.preprocess import colour_vectors
 from slrecon.reference import ReferencePattern
@@ -205,86 +206,23 @@ def epipolar_candidates(uv, reference: ReferencePattern, *, tol_px: float = 4.0,
 def stack_costs(spot_stack_idx, fibre_stack_idx, cost_matrix, *, cap: float) -> tuple[np.ndarray, np.ndarray]:
     """Best cyclic alignment of neighbour stacks, for P (spot, fibre) pairs at once.
 
-    spot_stack_idx : (P, M) indices of each spot's neighbours (clockwise, -1 padded);
+    spot_stack_idx : (P, M) indices of each spot's neighbours (clockwise, real entries first, -1 padded);
     fibre_stack_idx : (P, M) indices of each fibre's reference neighbours (clockwise, -1 padded);
-    cost_matrix : callable (spot indices (...), fibre indices (...)) -> costs (...) of pairing
-    neighbour spot n with neighbour fibre g (already capped at ``cap``).
+    cost_matrix : (N_spots, N_fibres) cost of pairing neighbour spot n with neighbour fibre g
+    (capped at ``cap`` here; inf: impossible, e.g. off the epipolar candidates).
     Every cyclic shift k of the fibre stack is aligned with the spot stack by dynamic programming
     (match: the pair cost; gap, a neighbour seen on one side only: cap / 2). Returns ((P,) the
     lowest total cost over shifts, (P,) the number of pairs matched below the cap in that alignment).
+    (Compiled: slrecon._kernels.stack_alignment.)
     """
-    a = np.asarray(spot_stack_idx)
-    b = np.asarray(fibre_stack_idx)
-    P, M = a.shape
-    if P == 0:
-        return np.zeros(0), np.zeros(0, dtype=np.int64)
-    chunk = max(1, 2**21 // max(M, 1) ** 3)  # bound the (P, M, M, M) work arrays (~16 MB each)
-    if P > chunk:
-        parts = [_stack_costs(a[i:i + chunk], b[i:i + chunk], cost_matrix, cap) for i in range(0, P, chunk)]
-        return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
-    return _stack_costs(a, b, cost_matrix, cap)
-
-
-def _stack_costs(a, b, cost_matrix, cap):
-    P, M = a.shape
-    p_len = (a >= 0).sum(axis=1)
-    q_len = (b >= 0).sum(axis=1)
-    gap = cap / 2.0
-    k = np.arange(M)
-    j = np.arange(M)
-    # shifted fibre stacks: (P, K, M), entry (k, j) = b[(j + k) mod q] for j < q, else -1
-    q_safe = np.maximum(q_len, 1)
-    idx = (j[None, None, :] + k[None, :, None]) % q_safe[:, None, None]
-    bs = np.take_along_axis(np.broadcast_to(b[:, None, :], (P, M, M)), idx, axis=2)
-    bs = np.where(j[None, None, :] < q_len[:, None, None], bs, -1)
-    valid_k = k[None, :] < q_safe[:, None]
-    # pair costs (P, K, M_i, M_j)
-    ai = np.broadcast_to(a[:, None, :, None], (P, M, M, M))
-    bj = np.broadcast_to(bs[:, :, None, :], (P, M, M, M))
-    both = (ai >= 0) & (bj >= 0)
-    pc = np.full((P, M, M, M), np.inf)
-    pc[both] = cost_matrix(ai[both], bj[both])
-    # DP over (i, j); padded entries are skipped for free
-    INF = np.inf
-    D = np.full((P, M, M + 1, M + 1), INF)
-    G = np.zeros((P, M, M + 1, M + 1), dtype=np.int64)  # good matches along the best path
-    D[:, :, 0, 0] = 0.0
-    a_real = (a >= 0)[:, None, :]           # (P, 1, M)
-    b_real = bs >= 0                        # (P, K, M)
-    for i in range(M + 1):
-        for jj in range(M + 1):
-            if i == 0 and jj == 0:
-                continue
-            best = np.full((P, M), INF)
-            good = np.zeros((P, M), dtype=np.int64)
-            if i > 0:  # gap in the fibre stack (spot neighbour i-1 unmatched)
-                step = np.where(a_real[:, :, i - 1], gap, 0.0)
-                cand = D[:, :, i - 1, jj] + step
-                better = cand < best
-                best = np.where(better, cand, best)
-                good = np.where(better, G[:, :, i - 1, jj], good)
-            if jj > 0:  # gap in the spot stack
-                step = np.where(b_real[:, :, jj - 1], gap, 0.0)
-                cand = D[:, :, i, jj - 1] + step
-                better = cand < best
-                best = np.where(better, cand, best)
-                good = np.where(better, G[:, :, i, jj - 1], good)
-            if i > 0 and jj > 0:
-                c = pc[:, :, i - 1, jj - 1]
-                cand = D[:, :, i - 1, jj - 1] + c
-                better = cand < best
-                best = np.where(better, cand, best)
-                good = np.where(better, G[:, :, i - 1, jj - 1] + (c < cap), good)
-            D[:, :, i, jj] = best
-            G[:, :, i, jj] = good
-    total = np.where(valid_k, D[:, :, M, M], INF)
-    kbest = np.argmin(total, axis=1)
-    cost = total[np.arange(P), kbest]
-    support = G[np.arange(P), kbest, M, M]
-    empty = (p_len == 0) | (q_len == 0)
-    cost = np.where(empty, gap * np.maximum(p_len, q_len), cost)
-    support = np.where(empty, 0, support)
-    return cost, support
+    a = np.ascontiguousarray(spot_stack_idx, dtype=np.int64)
+    b = np.ascontiguousarray(fibre_stack_idx, dtype=np.int64)
+    if a.ndim != 2 or a.shape != b.shape:
+        raise ValueError(f"stack_costs: expected two (P, M) index arrays, got shapes {a.shape} and {b.shape}")
+    cost = np.ascontiguousarray(cost_matrix, dtype=np.float64)
+    if cost.ndim != 2 or (a.size and (a.max() >= cost.shape[0] or b.max() >= cost.shape[1])):
+        raise ValueError(f"stack_costs: cost_matrix of shape {cost.shape} does not cover the stacks' indices")
+    return stack_alignment(a, b, cost, float(cap))
 
 
 # --- step 4: local registration --------------------------------------------------------------------------
@@ -391,13 +329,7 @@ class _State:
         for r, (s, f) in enumerate(zip(spots, fibres)):
             a[r, :len(self.nbrs[s])] = self.nbrs[s]
             b[r, :len(self.ref_nbrs[f])] = self.ref_nbrs[f]
-        cap = o.stack_cap
-
-        def pair_cost(n_idx, g_idx):
-            c = self.colour_cost[n_idx, g_idx]  # inf off the epipolar candidates
-            return np.minimum(c, cap)
-
-        st_cost, support = stack_costs(a, b, pair_cost, cap=cap)
+        st_cost, support = stack_costs(a, b, self.colour_cost, cap=o.stack_cap)  # inf off the epipolar candidates
         total = cc[rows, fibres] + st_cost
         n_vec = 1 + np.maximum((a >= 0).sum(1), (b >= 0).sum(1))
         # softmax share per spot over its candidates + none

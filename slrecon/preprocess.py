@@ -29,10 +29,12 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 import scipy.sparse as sp
-from scipy import ndimage as ndi
 from scipy.spatial import cKDTree
 
+from slrecon._kernels import halo_pair_sums
+
 __all__ = ["check_image", "remove_specular", "smooth", "colour_vectors", "spectral_angle", "spot_halos", "SpotHalos",
+           "labelled_pixels", "segment_sums", "fit_halos",
            "DEFAULT_WHITE_ANGLE_RAD", "DEFAULT_HIGHLIGHT_PERCENTILE", "HALO_INNER_SPACINGS", "HALO_REACH_SPACINGS"]
 
 #: Highlights must be brighter (channel sum) than this percentile of the image (see remove_specular).
@@ -69,16 +71,36 @@ def channel_sum(image: np.ndarray) -> np.ndarray:
     return (image.reshape(-1, c) @ np.ones(c, dtype=image.dtype)).reshape(h, w).astype(np.float64)
 
 
-def _finite(image: np.ndarray, *, where: str) -> np.ndarray:
-    """``image`` with NaN/inf replaced by 0 (a copy, with a warning) or ``image`` itself."""
-    if image.ndim == 3 and np.isfinite(channel_sum(image)).all():  # a NaN/inf makes its pixel's sum one
-        return image
+def _finite(image: np.ndarray, *, where: str, intensity: np.ndarray | None = None) -> np.ndarray:
+    """``image`` with NaN/inf replaced by 0 (a copy, with a warning) or ``image`` itself.
+    intensity : the image's ``channel_sum`` when the caller has it (tested instead of recomputed)."""
+    if image.ndim == 3:  # a NaN/inf makes its pixel's sum one
+        if intensity is None:
+            intensity = channel_sum(image)
+        if np.isfinite(intensity).all():
+            return image
     bad = ~np.isfinite(image)
     if bad.any():
         warnings.warn(f"{where}: {int(bad.sum())} non-finite values (NaN/inf) replaced by 0",
                       RuntimeWarning, stacklevel=3)
         image = np.where(bad, 0.0, image).astype(image.dtype, copy=False)
     return image
+
+
+def _percentile(a: np.ndarray, q: float) -> float:
+    """``np.percentile(a, q)`` (linear interpolation) of a finite array by one partition at the lower
+    rank, the next value being the minimum above it: 5x faster for a frame than np.percentile (whose
+    two-rank partition costs as much as five). The interpolation is numpy's own."""
+    flat = np.ravel(a)
+    n = flat.size
+    index = q / 100.0 * (n - 1)
+    lo = min(int(np.floor(index)), n - 1)
+    part = np.partition(flat, lo)
+    t = index - lo
+    below = float(part[lo])
+    above = float(part[lo + 1:].min()) if lo + 1 < n else below
+    # numpy's lerp: from the nearer end (exact at t = 0 and t = 1)
+    return below + (above - below) * t if t < 0.5 else above - (above - below) * (1.0 - t)
 
 
 def _blur(image: np.ndarray, sigma: float, ksize: int) -> np.ndarray:
@@ -195,7 +217,8 @@ def _blur_constant(image: np.ndarray, sigma: float, ksize: int) -> np.ndarray:
 
 
 def remove_specular(image: np.ndarray, *, threshold: float | None = None, dilation_px: int = 3,
-                    white_angle_rad: float = DEFAULT_WHITE_ANGLE_RAD) -> tuple[np.ndarray, np.ndarray]:
+                    white_angle_rad: float = DEFAULT_WHITE_ANGLE_RAD,
+                    intensity: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Detect specular highlights and replace them from their surroundings (paper Section 2.4).
 
     Steps: (1) high-intensity detection: a pixel is a highlight seed when its channel sum
@@ -213,7 +236,8 @@ def remove_specular(image: np.ndarray, *, threshold: float | None = None, dilati
     e.g. 1.31 for a hole in a constant 0.15 image, OpenCV 5.1.)
 
     image : (H, W, C) float. threshold : channel-sum level, same units as the image (None: the
-    robust default above). Returns (cleaned image (H, W, C) same dtype, mask (H, W) bool of the
+    robust default above). intensity : (H, W) float64 ``channel_sum(image)`` when the caller has
+    it (not recomputed). Returns (cleaned image (H, W, C) same dtype, mask (H, W) bool of the
     replaced pixels). Pixels outside the mask are returned bit for bit unchanged. Limitation: an
     image whose brightest 0.1 % is genuinely white (a white-light image of a white target) loses
     that 0.1 % to interpolation; pass an explicit ``threshold`` (e.g. the sensor's clip level).
@@ -221,17 +245,17 @@ def remove_specular(image: np.ndarray, *, threshold: float | None = None, dilati
     image = check_image(image)
     if dilation_px < 0:
         raise ValueError(f"remove_specular: dilation_px must be >= 0, got {dilation_px}")
-    finite = _finite(image, where="remove_specular")
-    s = channel_sum(finite)
+    finite = _finite(image, where="remove_specular", intensity=intensity)
+    s = intensity if intensity is not None and finite is image else channel_sum(finite)
     if threshold is None:
-        threshold = float(np.percentile(s, DEFAULT_HIGHLIGHT_PERCENTILE))
+        threshold = _percentile(s, DEFAULT_HIGHLIGHT_PERCENTILE)
     seeds = (s >= threshold) & (s > 0)
     rr, cc = np.nonzero(seeds)  # few pixels: test their colour only
     seeds[rr, cc] = spectral_angle(finite[rr, cc], np.ones(image.shape[2])) <= white_angle_rad
     if dilation_px > 0 and seeds.any():
         yy, xx = np.mgrid[-dilation_px:dilation_px + 1, -dilation_px:dilation_px + 1]
-        disc = xx**2 + yy**2 <= dilation_px**2
-        mask = ndi.binary_dilation(seeds, structure=disc)
+        disc = (xx**2 + yy**2 <= dilation_px**2).astype(np.uint8)
+        mask = cv2.dilate(seeds.view(np.uint8), disc, borderType=cv2.BORDER_CONSTANT, borderValue=0).view(bool)
     else:
         mask = seeds
     if not mask.any():
@@ -274,6 +298,15 @@ class SpotHalos:
     spacing_px: float
     n_gap_px: int
 
+    def scaled(self, channel_scale) -> SpotHalos:
+        """The model of the image with each channel multiplied by ``channel_scale`` (C,) > 0: the
+        fit is linear in each channel (the kernel and the blocks rejected do not change), so its
+        light sums scale with their channel (to rounding)."""
+        k = np.asarray(channel_scale, dtype=np.float64)
+        return SpotHalos(own=self.own * k, halo=self.halo * k, segment_sum=self.segment_sum * k,
+                         background=self.background * k, radii_px=self.radii_px, kernel=self.kernel,
+                         spacing_px=self.spacing_px, n_gap_px=self.n_gap_px)
+
     @property
     def halo_fraction(self) -> np.ndarray:
         """(N,) |halo| / |own|: the neighbours' light relative to the spot's own (inf: no own light)."""
@@ -290,17 +323,33 @@ def _hat_weights(d: np.ndarray, knots: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return b, x - b
 
 
+def _medians(a: np.ndarray) -> np.ndarray:
+    """``np.median(a, axis=-1)`` of a finite (..., n) array, n >= 1, by one partition at the lower
+    middle (np.median's two-rank partition costs ~5x as much); the mean of the two middle values
+    for even n, as numpy computes it."""
+    n = a.shape[-1]
+    lo = (n - 1) // 2
+    part = np.partition(a, lo, axis=-1)
+    below = part[..., lo]
+    if n % 2:
+        return below
+    return (below + part[..., lo + 1:].min(axis=-1)) / 2.0
+
+
 def _robust_lstsq(D: np.ndarray, y: np.ndarray, passes: int = 2) -> np.ndarray:
-    """Least squares D x = y, refitted without the rows whose residual exceeds 3 x 1.4826 MAD."""
-    w = np.ones(len(y))
-    x = np.zeros(D.shape[1])
+    """Least squares D_c x_c = y_c for each c, refitted without the rows whose residual exceeds
+    3 x 1.4826 MAD. D : (C, G, B), y : (C, G). Returns x : (C, B)."""
+    C, G, B = D.shape
+    w = np.ones((C, G))
+    x = np.zeros((C, B))
+    eye = np.eye(B)
     for _ in range(passes):
-        Dw = D * w[:, None]
-        A = Dw.T @ D
-        A += np.eye(len(A)) * max(1e-12 * np.trace(A) / len(A), 1e-300)
-        x = np.linalg.solve(A, Dw.T @ y)
-        res = np.abs(y - D @ x)
-        w = (res <= 3.0 * 1.4826 * np.median(res) + 1e-300).astype(np.float64)
+        Dw = D * w[:, :, None]
+        A = np.matmul(Dw.transpose(0, 2, 1), D)
+        A += eye * np.maximum(1e-12 * np.trace(A, axis1=1, axis2=2) / B, 1e-300)[:, None, None]
+        x = np.linalg.solve(A, np.matmul(Dw.transpose(0, 2, 1), y[:, :, None]))[:, :, 0]
+        res = np.abs(y - np.matmul(D, x[:, :, None])[:, :, 0])
+        w = (res <= 3.0 * 1.4826 * _medians(res)[:, None] + 1e-300).astype(np.float64)
     return x
 
 
@@ -329,26 +378,47 @@ def spot_halos(image: np.ndarray, labels: np.ndarray, centres_px, *, inner_spaci
     fewer gap blocks than 4 x n_knots: no model (halo 0, background 0).
     """
     image = _finite(check_image(image), where="spot_halos")
-    C = image.shape[2]
     labels = np.asarray(labels)
     uv = np.asarray(centres_px, dtype=np.float64).reshape(-1, 2)
+    sums, area = segment_sums(*labelled_pixels(image, labels), len(uv))
+    return fit_halos(image, labels, uv, sums, area, inner_spacings=inner_spacings, reach_spacings=reach_spacings,
+                     n_knots=n_knots, n_rounds=n_rounds, block_px=block_px)
+
+
+def labelled_pixels(image: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The pixels of the segments, raster order: (owner (P,) int64 segment index 0..n-1 (label - 1),
+    pixels (P, C) float64 channel values). image : (H, W, C); labels : (H, W) int, 0 background."""
+    lab = np.asarray(labels).ravel()
+    idx = np.flatnonzero(lab)
+    return lab[idx].astype(np.int64) - 1, image.reshape(-1, image.shape[2])[idx].astype(np.float64)
+
+
+def segment_sums(owner: np.ndarray, pixels: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each segment's summed channel values (n, C) float64 and its area (n,) px, from
+    ``labelled_pixels``."""
+    area = np.bincount(owner, minlength=n).astype(np.float64)
+    sums = np.stack([np.bincount(owner, pixels[:, c], minlength=n) for c in range(pixels.shape[1])], axis=1)
+    return sums.reshape(n, pixels.shape[1]), area
+
+
+def fit_halos(image: np.ndarray, labels: np.ndarray, uv: np.ndarray, sums: np.ndarray, area: np.ndarray, *,
+              inner_spacings: float = HALO_INNER_SPACINGS, reach_spacings: float = HALO_REACH_SPACINGS,
+              n_knots: int = 8, n_rounds: int = 3, block_px: int = 4) -> SpotHalos:
+    """``spot_halos`` given the segments' sums and areas (``segment_sums``), for a finite image."""
+    C = image.shape[2]
     N = len(uv)
     B = n_knots
+    raw = sums
     spacing = _median_spacing(uv)
     knots = np.linspace(inner_spacings * spacing, reach_spacings * spacing, B + 1) if spacing > 0 \
         else np.linspace(0.0, 1.0, B + 1)
-    m = labels > 0
-    owner_px = labels[m].astype(np.int64) - 1
-    pixels = image[m].astype(np.float64)
-    area = np.bincount(owner_px, minlength=N).astype(np.float64)
-    raw = np.stack([np.bincount(owner_px, pixels[:, c], minlength=N) for c in range(C)], axis=1).reshape(N, C)
     empty = SpotHalos(own=raw, halo=np.zeros_like(raw), segment_sum=raw, background=np.zeros(C), radii_px=knots,
                       kernel=np.zeros((C, B + 1)), spacing_px=spacing, n_gap_px=0)
     if N < 2 or not spacing > 0:
         return empty
     means, nearest, rows, spots, dist = _blocks(image, uv, knots[-1], block_px)
     far = nearest >= knots[-1]
-    background = np.median(means[far], axis=0) if far.sum() >= 4 * B else np.zeros(C)
+    background = _medians(np.ascontiguousarray(means[far].T)) if far.sum() >= 4 * B else np.zeros(C)
     is_gap = (nearest >= knots[0]) & ~far
     n_gap = int(is_gap.sum())
     if n_gap < 4 * B:
@@ -369,7 +439,7 @@ def spot_halos(image: np.ndarray, labels: np.ndarray, centres_px, *, inner_spaci
     halo = np.zeros_like(S)
     for _ in range(n_rounds):
         D = np.ascontiguousarray((M @ P).reshape(n_gap, B, C).transpose(2, 0, 1))  # (C, gaps, B)
-        tau = np.stack([_robust_lstsq(D[c], y_c[c]) for c in range(C)])
+        tau = _robust_lstsq(D, y_c)
         contrib = (Q @ tau.T) * P[pk]  # (pairs, C)
         halo = np.stack([np.bincount(pj, contrib[:, c], minlength=N) for c in range(C)], axis=1)
         P = S - halo
@@ -392,8 +462,8 @@ def _blocks(image, uv, reach_px, block):
     spot's blocks in raster order. All spots at once: a (N, 2n + 1, 2n + 1) window of blocks each."""
     H, W, C = image.shape
     nv, nu = H // block, W // block
-    tiles = image[:nv * block, :nu * block].reshape(nv, block, nu, block, C)
-    means = tiles.sum(axis=1).sum(axis=2).astype(np.float64) / block**2  # (two sums: 4x faster than mean)
+    rows = image[:nv * block, :nu * block].reshape(nv, block, nu * block * C).sum(axis=1)  # add whole rows first
+    means = rows.reshape(nv, nu, block, C).sum(axis=2).astype(np.float64) / block**2
     centre = (block - 1) / 2.0
     n = int(np.ceil(reach_px / block)) + 1
     offset = np.arange(-n, n + 1)
@@ -412,34 +482,7 @@ def _blocks(image, uv, reach_px, block):
 
 def _segment_kernel_sums(labels, uv, knots):
     """For every pair (segment j, other spot k) within reach: the sums over j's pixels x of the hat
-    functions at max(|x - x_k|, r0). Returns (j (P,), k (P,), sums (P, B)). labels : 1..N."""
-    H, W = labels.shape
-    R = knots[-1]
-    B = len(knots) - 1
-    n = len(uv)
-    reach = int(np.ceil(R))
-    pj, pk, sums = [], [], []
-    for k, (u, v) in enumerate(uv):
-        i0, i1 = max(int(np.floor(u - reach)), 0), min(int(np.ceil(u + reach)) + 1, W)
-        j0, j1 = max(int(np.floor(v - reach)), 0), min(int(np.ceil(v + reach)) + 1, H)
-        if i0 >= i1 or j0 >= j1:
-            continue
-        win = labels[j0:j1, i0:i1]
-        jj, ii = np.nonzero((win > 0) & (win != k + 1))
-        if jj.size == 0:
-            continue
-        d = np.hypot(ii + i0 - u, jj + j0 - v)
-        near = d < R
-        if not near.any():
-            continue
-        owner = win[jj[near], ii[near]].astype(np.int64) - 1
-        b, t = _hat_weights(d[near], knots)  # clamped to r0 below it
-        acc = (np.bincount(owner * (B + 1) + b, 1.0 - t, minlength=n * (B + 1)) +
-               np.bincount(owner * (B + 1) + b + 1, t, minlength=n * (B + 1))).reshape(n, B + 1)
-        seg = np.flatnonzero(acc.any(axis=1))
-        pj.append(seg)
-        pk.append(np.full(len(seg), k, dtype=np.int64))
-        sums.append(acc[seg, :B])
-    if not pj:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, B))
-    return np.concatenate(pj), np.concatenate(pk), np.concatenate(sums)
+    functions at max(|x - x_k|, r0). Returns (j (P,), k (P,), sums (P, B)). labels : 1..N.
+    (Compiled: slrecon._kernels.halo_pair_sums.)"""
+    return halo_pair_sums(np.ascontiguousarray(labels, dtype=np.int32), np.ascontiguousarray(uv, dtype=np.float64),
+                          np.ascontiguousarray(knots, dtype=np.float64))

@@ -189,14 +189,16 @@ def _smoothing_gain(sigma: float, ksize: int) -> float:
 
 
 def find_foreground(image: np.ndarray, *, smooth_sigma: float = 1.0, ksize: int = 7, h_rel: float = 0.002,
-                    noise_k: float = 5.0, mask_fraction: float = 0.2, where: str = "segment") -> Foreground | None:
+                    noise_k: float = 5.0, mask_fraction: float = 0.2, where: str = "segment",
+                    intensity: np.ndarray | None = None) -> Foreground | None:
     """The foreground stage of the module docstring (steps 1-5). Returns None (with a
     SegmentationWarning) when the image has no maxima: all dark, constant, or noise only.
 
     image : (H, W, C) float. smooth_sigma / ksize : Gaussian smoothing of the intensity (pixels;
     sigma 0 disables it). h_rel : H-maxima height as a fraction of the dynamic range (max - b).
     noise_k : minimum height in units of the noise sigma_n. mask_fraction : spot mask level as a
-    fraction of each spot's height above the background, 0..1.
+    fraction of each spot's height above the background, 0..1. intensity : (H, W) float64
+    ``slrecon.preprocess.channel_sum(image)`` when the caller has it (not recomputed; a copy is clipped).
     """
     image = check_image(image)
     if not 0 <= mask_fraction < 1:
@@ -205,7 +207,9 @@ def find_foreground(image: np.ndarray, *, smooth_sigma: float = 1.0, ksize: int 
         raise ValueError(f"{where}: need h_rel > 0 and noise_k >= 0, got {h_rel}, {noise_k}")
     img = np.ascontiguousarray(image, dtype=np.float32)
     height, width = img.shape[:2]
-    s_full = channel_sum(img)
+    if intensity is not None and intensity.shape != (height, width):
+        raise ValueError(f"{where}: intensity has shape {intensity.shape}, the image {image.shape}")
+    s_full = channel_sum(img) if intensity is None else np.array(intensity, dtype=np.float64)
     if not np.isfinite(s_full).all():  # a NaN/inf in any channel makes the sum non-finite: cheap test
         img = _finite(img, where=where)
         s_full = channel_sum(img)
@@ -583,16 +587,18 @@ _COMMON_DOC = """
         (``slrecon.preprocess.remove_specular``); smoothing is done here.
     smooth_sigma, ksize : the paper's Gaussian pre-filter (sigma 1 px, 7 x 7), for the intensity
         and, in the normalized cut, the colour vectors. h_rel, noise_k, mask_fraction : the
-        foreground stage (module docstring).
+        foreground stage (module docstring). intensity : (H, W) float64 channel sum of the image
+        (``slrecon.preprocess.channel_sum``) when the caller has it: not recomputed.
     Returns a Segmentation; an empty one (with a SegmentationWarning) when there are no maxima.
     Raises ValueError for a non-float or non-(H, W, C) image.
 """
 
 
 def segment_watershed(image: np.ndarray, *, smooth_sigma: float = 1.0, ksize: int = 7, h_rel: float = 0.002,
-                      noise_k: float = 5.0, mask_fraction: float = 0.2) -> Segmentation:
+                      noise_k: float = 5.0, mask_fraction: float = 0.2,
+                      intensity: np.ndarray | None = None) -> Segmentation:
     fg = find_foreground(image, smooth_sigma=smooth_sigma, ksize=ksize, h_rel=h_rel, noise_k=noise_k,
-                         mask_fraction=mask_fraction, where="watershed")
+                         mask_fraction=mask_fraction, where="watershed", intensity=intensity)
     if fg is None:
         return _empty(image, "watershed")
     return _finalise(fg, fg.basins, image.shape[:2], "watershed")
@@ -607,9 +613,9 @@ segment_watershed.__doc__ = """Fast mode: marker-controlled watershed of the smo
 
 
 def _segment_ncut(image, *, per_component, method, smooth_sigma, ksize, h_rel, noise_k, mask_fraction, r, eps1,
-                  eps2) -> Segmentation:
+                  eps2, intensity) -> Segmentation:
     fg = find_foreground(image, smooth_sigma=smooth_sigma, ksize=ksize, h_rel=h_rel, noise_k=noise_k,
-                         mask_fraction=mask_fraction, where=method)
+                         mask_fraction=mask_fraction, where=method, intensity=intensity)
     if fg is None:
         return _empty(image, method)
     if not (r > 0 and eps1 > 0 and eps2 > 0):
@@ -629,9 +635,10 @@ def _segment_ncut(image, *, per_component, method, smooth_sigma, ksize, h_rel, n
 
 def segment_ncut(image: np.ndarray, *, smooth_sigma: float = 1.0, ksize: int = 7, h_rel: float = 0.002,
                  noise_k: float = 5.0, mask_fraction: float = 0.2, r: float = 3.0, eps1: float = 0.2,
-                 eps2: float = 5.0) -> Segmentation:
+                 eps2: float = 5.0, intensity: np.ndarray | None = None) -> Segmentation:
     return _segment_ncut(image, per_component=False, method="ncut", smooth_sigma=smooth_sigma, ksize=ksize,
-                         h_rel=h_rel, noise_k=noise_k, mask_fraction=mask_fraction, r=r, eps1=eps1, eps2=eps2)
+                         h_rel=h_rel, noise_k=noise_k, mask_fraction=mask_fraction, r=r, eps1=eps1, eps2=eps2,
+                         intensity=intensity)
 
 
 segment_ncut.__doc__ = """The paper's normalized-cut spot segmentation (Section 2.4, steps 1-5).
@@ -657,10 +664,10 @@ segment_ncut.__doc__ = """The paper's normalized-cut spot segmentation (Section 
 
 def segment_ncut_components(image: np.ndarray, *, smooth_sigma: float = 1.0, ksize: int = 7, h_rel: float = 0.002,
                             noise_k: float = 5.0, mask_fraction: float = 0.2, r: float = 3.0, eps1: float = 0.2,
-                            eps2: float = 5.0) -> Segmentation:
+                            eps2: float = 5.0, intensity: np.ndarray | None = None) -> Segmentation:
     return _segment_ncut(image, per_component=True, method="ncut_components", smooth_sigma=smooth_sigma,
                          ksize=ksize, h_rel=h_rel, noise_k=noise_k, mask_fraction=mask_fraction, r=r, eps1=eps1,
-                         eps2=eps2)
+                         eps2=eps2, intensity=intensity)
 
 
 segment_ncut_components.__doc__ = """The normalized cut of ``segment_ncut`` on each connected component separately.

@@ -141,3 +141,18 @@ def test_spot_halos_without_neighbours_models_no_halo():
     np.testing.assert_allclose(h.own, h.segment_sum)
     empty = spot_halos(image, np.zeros((40, 40), np.int32), np.zeros((0, 2)))
     assert empty.own.shape == (0, 2) and empty.halo_fraction.shape == (0,)
+
+
+def test_halo_model_scales_with_each_channel():
+    """The decoder fits the halos on the unscaled image and scales the result (SpotHalos.scaled):
+    the fit is linear in each channel, so this equals fitting the channel-scaled image up to float32
+    rounding of the scaled pixels (1e-6 relative); the kernel and the gap count do not change."""
+    image, labels, centres, _, _ = _hex_scene(halo_peak=0.04, noise_sigma=1e-4)
+    scale = np.array([0.5, 3.0, 40.0])
+    direct = spot_halos(image * scale.astype(np.float32), labels, centres)
+    scaled = spot_halos(image, labels, centres).scaled(scale)
+    for name in ("own", "halo", "segment_sum", "background"):
+        a, b = getattr(direct, name), getattr(scaled, name)
+        np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6 * np.abs(a).max(), err_msg=name)
+    np.testing.assert_allclose(scaled.kernel, direct.kernel, rtol=1e-5, atol=1e-9)
+    assert scaled.n_gap_px == direct.n_gap_px

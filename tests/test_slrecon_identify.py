@@ -95,7 +95,7 @@ def test_delaunay_drops_edges_to_an_isolated_outlier_but_keeps_a_hole():
 
 
 def test_stack_costs_find_the_cyclic_shift_and_allow_a_missing_neighbour():
-    cost = lambda a, b: np.minimum(np.where(a == b, 0.0, 9.0), 9.0)  # pairing cost: 0 iff same item
+    cost = np.where(np.eye(6) > 0, 0.0, 20.0)    # pairing cost: 0 iff same item (20: capped at 9)
     a = np.array([[2, 3, 4, 5, 0, 1]])            # the fibre's stack rotated by two
     b = np.array([[0, 1, 2, 3, 4, 5]])
     c, s = stack_costs(a, b, cost, cap=9.0)

@@ -186,3 +186,30 @@ def test_remove_specular_small_highlight_among_brighter_coloured_spots():
     out, mask = remove_specular(image)
     assert mask[r <= 2.5].all() and not mask[r > 2.5 + 3.5].any()  # highlight + dilation, no spot pixel
     np.testing.assert_allclose(out[r <= 2.5], 0.05, rtol=0.03)  # flat background restored
+
+
+def test_fast_percentile_and_medians_equal_numpys():
+    """The partition-based order statistics the decoder uses must give numpy's values to the bit
+    (np.percentile's linear interpolation, np.median's mean of the two middle values)."""
+    from slrecon.preprocess import _medians, _percentile
+
+    rng = np.random.default_rng(0)
+    for n in (1, 2, 3, 10, 1000, 1001, 65536):
+        a = rng.normal(size=n) * 37.0
+        a[: n // 3] = np.round(a[: n // 3])  # ties
+        for q in (0.0, 12.5, 50.0, 99.9, 100.0):
+            assert _percentile(a, q) == np.percentile(a, q)
+        rows = rng.normal(size=(4, n))
+        assert np.array_equal(_medians(rows), np.median(rows, axis=-1))
+
+
+def test_remove_specular_with_the_callers_intensity_is_the_same():
+    """``intensity`` is only a precomputed channel sum: the result must not change."""
+    from slrecon.preprocess import channel_sum
+
+    rng = np.random.default_rng(4)
+    img = rng.uniform(0, 0.2, (60, 80, 3)).astype(np.float32)
+    img[20:26, 30:36] = 1.0  # a white highlight
+    a, ma = remove_specular(img)
+    b, mb = remove_specular(img, intensity=channel_sum(img))
+    assert ma.any() and np.array_equal(ma, mb) and np.array_equal(a, b)

@@ -1,0 +1,137 @@
+"""The compiled decoder kernels (slrecon._kernels) against plain-Python statements of what they compute.
+
+Each reference is the definition written as loops, on small random cases where every branch is hit
+(empty stacks, padding, pixels beyond reach, NaN vertices). Tolerances: the kernels add in the same
+order as the references, so sums agree to a few ulps (1e-12 relative); integer outputs exactly.
+"""
+import math
+
+import numpy as np
+import pytest
+
+from slrecon._kernels import halo_pair_sums, polyline_distance, stack_alignment
+
+
+def _halo_reference(labels, uv, knots):
+    B = len(knots) - 1
+    R = knots[-1]
+    acc = {}
+    H, W = labels.shape
+    for k, (u, v) in enumerate(uv):
+        for j in range(H):
+            for i in range(W):
+                owner = labels[j, i] - 1
+                if owner < 0 or owner == k:
+                    continue
+                d = math.sqrt((i - u) ** 2 + (j - v) ** 2)
+                if not d < R:
+                    continue
+                x = min(max((d - knots[0]) / (knots[1] - knots[0]), 0.0), B)
+                b = min(int(x), B - 1)
+                row = acc.setdefault((k, owner), np.zeros(B + 1))
+                row[b] += 1.0 - x + b
+                row[b + 1] += x - b
+    keys = sorted(acc)
+    return (np.array([j for _, j in keys], dtype=np.int64), np.array([k for k, _ in keys], dtype=np.int64),
+            np.array([acc[key][:B] for key in keys]).reshape(-1, B))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_halo_pair_sums_match_the_definition(seed):
+    rng = np.random.default_rng(seed)
+    H, W, N = 40, 55, 9
+    uv = rng.uniform([0, 0], [W - 1, H - 1], (N, 2))
+    jj, ii = np.mgrid[:H, :W]
+    d2 = (ii[..., None] - uv[:, 0]) ** 2 + (jj[..., None] - uv[:, 1]) ** 2
+    labels = (np.argmin(d2, axis=2) + 1).astype(np.int32)
+    labels[np.min(d2, axis=2) > 5.0**2] = 0  # discs of radius 5 around the centres (Voronoi-cut)
+    knots = np.linspace(3.0, 14.0, 7)
+    got = halo_pair_sums(labels, uv, knots)
+    want = _halo_reference(labels, uv, knots)
+    assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+    np.testing.assert_allclose(got[2], want[2], rtol=1e-12, atol=1e-12)
+    assert len(got[0]) > 0 and not np.any(got[0] == got[1])  # pairs exist; a spot never pairs with itself
+
+
+def test_halo_pair_sums_without_segments_or_spots():
+    knots = np.linspace(1.0, 5.0, 5)
+    j, k, s = halo_pair_sums(np.zeros((8, 8), np.int32), np.array([[3.0, 3.0]]), knots)
+    assert j.size == k.size == 0 and s.shape == (0, 4)
+    j, k, s = halo_pair_sums(np.zeros((8, 8), np.int32), np.zeros((0, 2)), knots)
+    assert s.shape == (0, 4)
+
+
+def _stack_reference(a, b, cost, cap):
+    """min over cyclic shifts of the fibre stack of the edit-distance alignment (gaps cap / 2)."""
+    p = [x for x in a if x >= 0]
+    q = [x for x in b if x >= 0]
+    gap = cap / 2
+    if not p or not q:
+        return gap * max(len(p), len(q)), 0
+    best = (math.inf, 0)
+    for s in range(len(q)):
+        qs = q[s:] + q[:s]
+        D = [[(math.inf, 0)] * (len(qs) + 1) for _ in range(len(p) + 1)]
+        D[0][0] = (0.0, 0)
+        for i in range(len(p) + 1):
+            for j in range(len(qs) + 1):
+                if i == j == 0:
+                    continue
+                options = []
+                if i:
+                    options.append((D[i - 1][j][0] + gap, D[i - 1][j][1]))
+                if j:
+                    options.append((D[i][j - 1][0] + gap, D[i][j - 1][1]))
+                if i and j:
+                    c = min(cost[p[i - 1], qs[j - 1]], cap)
+                    options.append((D[i - 1][j - 1][0] + c, D[i - 1][j - 1][1] + (c < cap)))
+                D[i][j] = min(options, key=lambda o: o[0])  # first of equal costs, as the kernel
+        if D[-1][-1][0] < best[0]:
+            best = D[-1][-1]
+    return best
+
+
+def test_stack_alignment_matches_the_definition():
+    rng = np.random.default_rng(3)
+    n, f, M, cap = 12, 10, 6, 9.0
+    cost = rng.uniform(0.0, 14.0, (n, f))
+    cost[rng.random((n, f)) < 0.2] = np.inf  # impossible pairs (off the epipolar candidates)
+    P = 200
+    a = np.full((P, M), -1, dtype=np.int64)
+    b = np.full((P, M), -1, dtype=np.int64)
+    for r in range(P):
+        la, lb = rng.integers(0, M + 1, 2)
+        a[r, :la] = rng.choice(n, la, replace=False)
+        b[r, :lb] = rng.choice(f, lb, replace=False)
+    got_cost, got_support = stack_alignment(a, b, cost, cap)
+    want = [_stack_reference(a[r], b[r], cost, cap) for r in range(P)]
+    np.testing.assert_allclose(got_cost, [w[0] for w in want], rtol=1e-12)
+    assert np.array_equal(got_support, [w[1] for w in want])
+
+
+def _polyline_reference(point, line):
+    best = (math.inf, 0, 0.0)
+    for s in range(len(line) - 1):
+        a, b = line[s], line[s + 1]
+        ab = b - a
+        if not np.all(np.isfinite(ab)):
+            continue
+        len2 = float(ab @ ab) or 1.0
+        t = min(max(float((point - a) @ ab) / len2, 0.0), 1.0)
+        d = float(np.linalg.norm(point - a - t * ab))
+        if d < best[0]:
+            best = (d, s, t)
+    return best
+
+
+def test_polyline_distance_whole_search_matches_the_definition():
+    rng = np.random.default_rng(5)
+    lines = np.cumsum(rng.normal(0.0, 5.0, (4, 12, 2)), axis=1)
+    lines[1, 4] = np.nan  # a vertex behind the camera: its two segments are skipped
+    uv = rng.uniform(-20, 20, (15, 2))
+    dist, seg, t = polyline_distance(uv, lines, np.zeros((4, 12)), np.zeros((4, 2)), -1)
+    for n in range(len(uv)):
+        for f in range(len(lines)):
+            d, s, tt = _polyline_reference(uv[n], lines[f])
+            assert dist[n, f] == pytest.approx(d, rel=1e-12, abs=1e-12)
+            assert seg[n, f] == s and t[n, f] == pytest.approx(tt, abs=1e-12)
