@@ -10,7 +10,7 @@ say so (tests/test_slrecon_kernels.py checks each against a plain-Python referen
 Not numba: loading llvmlite's LLVM into a process that runs Mitsuba's LLVM backend (drjit) breaks
 drjit's code generation ("LLVM ERROR: Cannot select"), and slbench renders and decodes in one process.
 """
-from libc.math cimport floor, INFINITY, isfinite, sqrt
+from libc.math cimport ceil, floor, INFINITY, isfinite, sqrt
 from libc.stdint cimport int32_t, int64_t
 import numpy as np
 
@@ -284,3 +284,268 @@ def polyline_distance(const double[:, ::1] uv, const double[:, :, ::1] lines, co
             os[n, f] = s_best
             ot[n, f] = t_best
     return dist, seg, param
+
+
+def reconstruct_dilation(const double[:, ::1] marker, const double[:, ::1] mask):
+    """Morphological reconstruction by dilation of ``marker`` under ``mask`` (marker <= mask),
+    8-connected: the limit of J <- min(dilate_3x3(J), mask). Vincent's hybrid algorithm (a raster
+    and an anti-raster scan, then a FIFO queue); values are copied, never computed, so the result
+    equals the iterated dilation exactly. Returns (H, W) float64."""
+    cdef Py_ssize_t H = marker.shape[0], W = marker.shape[1], i, j, di, dj, ni, nj, head = 0, tail = 0, p, q
+    out = np.array(marker, dtype=np.float64, copy=True)
+    cdef double[:, ::1] J = out
+    cdef double v
+    if H == 0 or W == 0:
+        return out
+    cdef Py_ssize_t[::1] queue = np.empty(H * W + 1, dtype=np.intp)
+    cdef char[:, ::1] queued = np.zeros((H, W), dtype=np.int8)
+    # forward scan: the already-visited neighbours are the row above and the pixel to the left
+    for j in range(H):
+        for i in range(W):
+            v = J[j, i]
+            for dj in range(-1, 1):
+                nj = j + dj
+                if nj < 0:
+                    continue
+                for di in range(-1, 2):
+                    if dj == 0 and di >= 0:
+                        break
+                    ni = i + di
+                    if 0 <= ni < W and J[nj, ni] > v:
+                        v = J[nj, ni]
+            J[j, i] = v if v < mask[j, i] else mask[j, i]
+    # backward scan, queueing the pixels that can still raise a neighbour
+    for j in range(H - 1, -1, -1):
+        for i in range(W - 1, -1, -1):
+            v = J[j, i]
+            for dj in range(0, 2):
+                nj = j + dj
+                if nj >= H:
+                    continue
+                for di in range(-1, 2):
+                    if dj == 0 and di <= 0:
+                        continue
+                    ni = i + di
+                    if 0 <= ni < W and J[nj, ni] > v:
+                        v = J[nj, ni]
+            v = v if v < mask[j, i] else mask[j, i]
+            J[j, i] = v
+            for dj in range(0, 2):
+                nj = j + dj
+                if nj >= H:
+                    continue
+                for di in range(-1, 2):
+                    if dj == 0 and di <= 0:
+                        continue
+                    ni = i + di
+                    if 0 <= ni < W and J[nj, ni] < v and J[nj, ni] < mask[nj, ni] and not queued[j, i]:
+                        queued[j, i] = 1
+                        queue[tail] = j * W + i
+                        tail += 1
+    # propagation (the queue is circular: a pixel is in it at most once at a time)
+    while head != tail:
+        p = queue[head]
+        head = (head + 1) % (H * W + 1)
+        j, i = p // W, p % W
+        queued[j, i] = 0
+        v = J[j, i]
+        for dj in range(-1, 2):
+            nj = j + dj
+            if nj < 0 or nj >= H:
+                continue
+            for di in range(-1, 2):
+                ni = i + di
+                if (di == 0 and dj == 0) or ni < 0 or ni >= W:
+                    continue
+                if J[nj, ni] < v and J[nj, ni] != mask[nj, ni]:
+                    J[nj, ni] = v if v < mask[nj, ni] else mask[nj, ni]
+                    if not queued[nj, ni]:
+                        queued[nj, ni] = 1
+                        queue[tail] = nj * W + ni
+                        tail = (tail + 1) % (H * W + 1)
+    return out
+
+
+cdef struct _Entry:
+    double value
+    int64_t age
+    Py_ssize_t index
+
+
+cdef inline bint _before(_Entry a, _Entry b) nogil:
+    return a.value < b.value or (a.value == b.value and a.age < b.age)
+
+
+cdef void _push(_Entry* heap, Py_ssize_t* n, _Entry e) nogil:
+    cdef Py_ssize_t k = n[0], parent
+    n[0] += 1
+    while k > 0:
+        parent = (k - 1) // 2
+        if not _before(e, heap[parent]):
+            break
+        heap[k] = heap[parent]
+        k = parent
+    heap[k] = e
+
+
+cdef _Entry _pop(_Entry* heap, Py_ssize_t* n) nogil:
+    cdef _Entry top = heap[0], last
+    cdef Py_ssize_t k = 0, child
+    n[0] -= 1
+    last = heap[n[0]]
+    while True:
+        child = 2 * k + 1
+        if child >= n[0]:
+            break
+        if child + 1 < n[0] and _before(heap[child + 1], heap[child]):
+            child += 1
+        if not _before(heap[child], last):
+            break
+        heap[k] = heap[child]
+        k = child
+    heap[k] = last
+    return top
+
+
+def watershed_4(const double[:, ::1] height, const int32_t[:, ::1] markers, const char[:, ::1] mask):
+    """Marker-controlled watershed (flooding from the markers in order of ``height``, lowest
+    first), 4-connected, limited to ``mask``: the algorithm of skimage.segmentation.watershed
+    (a priority queue ordered by (height, age of insertion); a pixel takes the label of the
+    neighbour it is first reached from), which gives the same labels wherever heights do not tie.
+    height : (H, W) float64; markers : (H, W) int32, 0 unlabelled (labelled pixels in the mask are
+    the seeds, pushed in raster order; those outside it are dropped, as skimage does); mask : (H, W)
+    int8 (0/1). Returns (H, W) int32.
+    """
+    cdef Py_ssize_t H = height.shape[0], W = height.shape[1], n = 0, p, q, i, j, d
+    cdef Py_ssize_t di[4]
+    cdef Py_ssize_t dj[4]
+    di[:] = [0, -1, 1, 0]
+    dj[:] = [-1, 0, 0, 1]
+    out = np.array(markers, dtype=np.int32, copy=True)
+    cdef int32_t[:, ::1] lab = out
+    cdef int64_t age = 0
+    cdef _Entry e, top
+    heap_store = np.empty(max(H * W, 1) * sizeof(_Entry), dtype=np.uint8)
+    cdef unsigned char[::1] store = heap_store
+    cdef _Entry* heap = <_Entry*> &store[0]
+    for j in range(H):
+        for i in range(W):
+            if lab[j, i] != 0 and not mask[j, i]:
+                lab[j, i] = 0
+    for j in range(H):
+        for i in range(W):
+            if lab[j, i] != 0:
+                e.value, e.age, e.index = height[j, i], 0, j * W + i
+                _push(heap, &n, e)
+    while n > 0:
+        top = _pop(heap, &n)
+        j, i = top.index // W, top.index % W
+        for d in range(4):
+            q = j + dj[d]
+            p = i + di[d]
+            if q < 0 or q >= H or p < 0 or p >= W or lab[q, p] != 0 or not mask[q, p]:
+                continue
+            age += 1
+            lab[q, p] = lab[j, i]
+            e.value, e.age, e.index = height[q, p], age, q * W + p
+            _push(heap, &n, e)
+    return out
+
+
+def segment_channel_sums(const int32_t[:, ::1] labels, const float[:, :, ::1] image, Py_ssize_t n):
+    """Each segment's summed channel values and its pixel count, one pass in raster order.
+
+    labels : (H, W) int32, 0 background, 1..n (others ignored); image : (H, W, C) float32.
+    Returns (sums (n, C) float64, area (n,) float64)."""
+    cdef Py_ssize_t H = labels.shape[0], W = labels.shape[1], C = image.shape[2], i, j, c, k
+    sums = np.zeros((n, C))
+    area = np.zeros(n)
+    cdef double[:, ::1] S = sums
+    cdef double[::1] A = area
+    for j in range(H):
+        for i in range(W):
+            k = labels[j, i] - 1
+            if k < 0 or k >= n:
+                continue
+            A[k] += 1.0
+            for c in range(C):
+                S[k, c] += image[j, i, c]
+    return sums, area
+
+
+def segment_colour_spread(const int32_t[:, ::1] labels, const float[:, :, ::1] image, const double[::1] scale,
+                          const double[:, ::1] colour):
+    """Per segment, sum over its pixels x (channels multiplied by ``scale``) of |x - (x . c) c|^2,
+    c the segment's unit colour (n, C): the spread of the pixels' colours about the segment's.
+    Returns (n,) float64."""
+    cdef Py_ssize_t H = labels.shape[0], W = labels.shape[1], C = image.shape[2], n = colour.shape[0], i, j, c, k
+    cdef double dot, r, acc
+    spread = np.zeros(n)
+    cdef double[::1] out = spread
+    for j in range(H):
+        for i in range(W):
+            k = labels[j, i] - 1
+            if k < 0 or k >= n:
+                continue
+            dot = 0.0
+            for c in range(C):
+                dot += image[j, i, c] * scale[c] * colour[k, c]
+            acc = 0.0
+            for c in range(C):
+                r = image[j, i, c] * scale[c] - dot * colour[k, c]
+                acc += r * r
+            out[k] += acc
+    return spread
+
+
+def block_means_and_pairs(const float[:, :, ::1] image, const double[:, ::1] uv, double reach_px, Py_ssize_t block):
+    """The image in block x block means, and which blocks lie near which spot centres.
+
+    image : (H, W, C) float32; uv : (N, 2) centres px; blocks are row-major, the last partial
+    row/column dropped, a block's centre at ((i + 0.5) block - 0.5, (j + 0.5) block - 0.5).
+    Returns (means (G, C) float64, nearest (G,) distance px of each block centre to its nearest spot
+    centre (inf outside every spot's window of ceil(reach / block) + 1 blocks), and every pair closer than ``reach_px`` as (block (E,),
+    spot (E,), distance (E,)), spot by spot, each spot's blocks in raster order)."""
+
+    cdef Py_ssize_t H = image.shape[0], W = image.shape[1], C = image.shape[2], N = uv.shape[0]
+    cdef Py_ssize_t nv = H // block, nu = W // block, i, j, c, bi, bj, k, n_reach, e = 0, g
+    cdef double centre = (block - 1) / 2.0, d, u, v, du, dv, inv = 1.0 / (block * block)
+    means = np.zeros((nv * nu, C))
+    cdef double[:, ::1] M = means
+    for j in range(nv * block):
+        bj = j // block
+        for bi in range(nu):
+            g = bj * nu + bi
+            for i in range(bi * block, bi * block + block):
+                for c in range(C):
+                    M[g, c] += image[j, i, c]
+    for g in range(nv * nu):
+        for c in range(C):
+            M[g, c] *= inv
+    nearest = np.full(nv * nu, INFINITY)
+    cdef double[::1] near = nearest
+    n_reach = <Py_ssize_t>ceil(reach_px / block) + 1
+    cdef Py_ssize_t cap = max(N * (2 * n_reach + 1) * (2 * n_reach + 1), 1)
+    rows = np.empty(cap, dtype=np.int64)
+    spots = np.empty(cap, dtype=np.int64)
+    dist = np.empty(cap)
+    cdef int64_t[::1] R = rows, S = spots
+    cdef double[::1] D = dist
+    cdef Py_ssize_t j0, i0
+    for k in range(N):
+        u, v = uv[k, 0], uv[k, 1]
+        if not (isfinite(u) and isfinite(v)):
+            continue
+        j0 = <Py_ssize_t>floor(v / block)
+        i0 = <Py_ssize_t>floor(u / block)
+        for bj in range(max(j0 - n_reach, 0), min(j0 + n_reach + 1, nv)):
+            for bi in range(max(i0 - n_reach, 0), min(i0 + n_reach + 1, nu)):
+                du, dv = bi * block + centre - u, bj * block + centre - v
+                d = sqrt(du * du + dv * dv)
+                g = bj * nu + bi
+                if d < near[g]:
+                    near[g] = d
+                if d < reach_px:
+                    R[e], S[e], D[e] = g, k, d
+                    e += 1
+    return means, nearest, rows[:e].copy(), spots[:e].copy(), dist[:e].copy()

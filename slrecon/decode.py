@@ -59,8 +59,8 @@ from slrecon.geometry import Calibration
 from slrecon.identify import STAGES, Identification, IdentifyOptions, identify
 from slrecon.io import FrameData, calibration_from_meta, read_frame, write_dir_atomic
 from slrecon.metrics import DecodeMetrics, DetectionMatch, countable_fibres, decode_metrics
-from slrecon.preprocess import (_finite, channel_sum, colour_vectors, fit_halos, labelled_pixels, remove_specular,
-                                segment_sums)
+from slrecon._kernels import segment_colour_spread
+from slrecon.preprocess import _finite, channel_sum, colour_vectors, fit_halos, remove_specular, segment_sums
 from slrecon.reference import DEFAULT_PLANE_Z_MM, ReferencePattern
 from slrecon.segment import segment
 from slrecon.wavelength import WavelengthLUT
@@ -115,17 +115,15 @@ class DecodeResult:
         return self.image * np.asarray(scale, dtype=np.float32)[None, None, :]
 
 
-def _spot_colours(owner, pixels, sums, scale):
-    """(colour (n, C), sigma (n,)) from the segments' pixels (``labelled_pixels``) and sums
-    (module docstring), each channel multiplied by ``scale``."""
-    x = pixels * scale[None, :]
-    col = colour_vectors(sums * scale[None, :])
-    c = col[owner]
-    perp = x - np.einsum("ij,ij->i", x, c)[:, None] * c
-    var = np.bincount(owner, np.einsum("ij,ij->i", perp, perp), minlength=len(sums))
-    norm = np.linalg.norm(sums * scale[None, :], axis=1)
+def _spot_colours(image, labels, sums, scale):
+    """(colour (n, C), sigma (n,)) of the segments (module docstring), each channel multiplied by
+    ``scale``; sums : (n, C) the segments' unscaled channel sums (slrecon.preprocess.segment_sums)."""
+    scaled = sums * scale[None, :]
+    col = colour_vectors(scaled)
+    spread = segment_colour_spread(labels, image, scale, np.ascontiguousarray(col))
+    norm = np.linalg.norm(scaled, axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
-        sigma = np.where(norm > 0, np.sqrt(var) / norm, np.pi / 2)
+        sigma = np.where(norm > 0, np.sqrt(spread) / norm, np.pi / 2)
     return col, sigma
 
 
@@ -139,14 +137,15 @@ def _halo_info(halo_fraction) -> dict:
 
 def _effective_noise_k(intensity: np.ndarray, noise_k: float = 5.0, real_k: float = 4.0) -> float:
     """``noise_k`` corrected for correlated noise (module docstring); intensity : (H, W) channel sum."""
-    from slrecon.preprocess import _blur
+    from slrecon.preprocess import _blur, _medians
     from slrecon.segment import _noise_sigma, _smoothing_gain
 
     s = np.maximum(intensity, 0.0)
     step = max(1, int(np.sqrt(s.size / 65536)))
     white = _noise_sigma(s, step) * _smoothing_gain(1.0, 7)
     sm = _blur(s, 1.0, 7)[::step, ::step]
-    real = 1.4826 * float(np.median(np.abs(sm - np.median(sm))))
+    sm = sm.ravel()
+    real = 1.4826 * float(_medians(np.abs(sm - _medians(sm))))
     if not (white > 0 and np.isfinite(real)):
         return noise_k
     return max(noise_k, real_k * real / white)
@@ -187,13 +186,13 @@ def decode_image(image: np.ndarray, reference: ReferencePattern, *, channel_scal
             raise DecodeError(f"channel_scale: expected {C} finite values > 0 (one per channel), got {scale.tolist()}")
     timings = {}
     t0 = time.perf_counter()
-    img = image.astype(np.float32, copy=False)
+    img = np.ascontiguousarray(image, dtype=np.float32)
     s = channel_sum(img)  # the intensity, computed once for every stage
     if not np.isfinite(s).all():
         img = _finite(img, where="decode_image", intensity=s)
         s = channel_sum(img)
     if specular and C >= 3:  # with fewer channels colour cannot tell a highlight from a spot
-        img, highlight = remove_specular(img, intensity=s)
+        img, highlight = remove_specular(img, intensity=s, copy=False)
         if highlight.any():
             s = s.copy()
             s[highlight] = channel_sum(img[highlight][None])[0]
@@ -218,9 +217,8 @@ def decode_image(image: np.ndarray, reference: ReferencePattern, *, channel_scal
         labels = new[labels]
     n = int(keep.sum())
     uv = seg.centroids_px[keep]
-    owner, pixels = labelled_pixels(img, labels)
-    sums, spot_area = segment_sums(owner, pixels, n)
-    col, sig = _spot_colours(owner, pixels, sums, scale)
+    sums, spot_area = segment_sums(img, labels, n)
+    col, sig = _spot_colours(img, labels, sums, scale)
     halo_fraction = None
     if halo and n >= 2:  # the halo model is linear in each channel: fitted unscaled, then scaled
         halos = fit_halos(img, labels, uv, sums, spot_area).scaled(scale)

@@ -59,6 +59,7 @@ candidates under the cost model.
 from __future__ import annotations
 
 import heapq
+import weakref
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -178,6 +179,20 @@ def delaunay_neighbours(points, *, max_edge_factor: float | None = 2.5) -> list[
     return out
 
 
+#: each reference pattern's Delaunay neighbours, per max_edge_factor (a pattern is not modified after it is
+#: built; decoding a stream of frames against one pattern triangulates it once)
+_REFERENCE_NEIGHBOURS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _reference_neighbours(ref: ReferencePattern, max_edge_factor: float | None) -> list[np.ndarray]:
+    """``delaunay_neighbours`` of the reference's valid positions, cached per pattern."""
+    per_factor = _REFERENCE_NEIGHBOURS.setdefault(ref, {})
+    if max_edge_factor not in per_factor:
+        pts = np.where(ref.valid[:, None], ref.uv_px, np.nan)
+        per_factor[max_edge_factor] = delaunay_neighbours(pts, max_edge_factor=max_edge_factor)
+    return per_factor[max_edge_factor]
+
+
 def neighbour_stacks(colours, neighbours) -> list[np.ndarray]:
     """Step 2: each spot's (k_i, C) stack of its neighbours' colour vectors, clockwise."""
     c = np.asarray(colours, dtype=np.float64)
@@ -276,8 +291,7 @@ class _State:
         c = ref.calibration.projector_centre_mm
         self.px_per_inverse_depth = float(ref.calibration.K[0, 0] * max(np.hypot(c[0], c[1]), 1e-9))
         self.nbrs = delaunay_neighbours(uv, max_edge_factor=opts.max_edge_factor)
-        ref_pts = np.where(ref.valid[:, None], ref.uv_px, np.nan)
-        self.ref_nbrs = delaunay_neighbours(ref_pts, max_edge_factor=opts.max_edge_factor)
+        self.ref_nbrs = _reference_neighbours(ref, opts.max_edge_factor)
         self.spacing = np.array([np.median(np.linalg.norm(uv[n] - uv[i], axis=1)) if len(n) else np.nan
                                  for i, n in enumerate(self.nbrs)])
         good = np.isfinite(self.spacing)

@@ -31,10 +31,10 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from slrecon._kernels import halo_pair_sums
+from slrecon._kernels import block_means_and_pairs, halo_pair_sums, segment_channel_sums
 
 __all__ = ["check_image", "remove_specular", "smooth", "colour_vectors", "spectral_angle", "spot_halos", "SpotHalos",
-           "labelled_pixels", "segment_sums", "fit_halos",
+           "segment_sums", "fit_halos",
            "DEFAULT_WHITE_ANGLE_RAD", "DEFAULT_HIGHLIGHT_PERCENTILE", "HALO_INNER_SPACINGS", "HALO_REACH_SPACINGS"]
 
 #: Highlights must be brighter (channel sum) than this percentile of the image (see remove_specular).
@@ -217,8 +217,8 @@ def _blur_constant(image: np.ndarray, sigma: float, ksize: int) -> np.ndarray:
 
 
 def remove_specular(image: np.ndarray, *, threshold: float | None = None, dilation_px: int = 3,
-                    white_angle_rad: float = DEFAULT_WHITE_ANGLE_RAD,
-                    intensity: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                    white_angle_rad: float = DEFAULT_WHITE_ANGLE_RAD, intensity: np.ndarray | None = None,
+                    copy: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Detect specular highlights and replace them from their surroundings (paper Section 2.4).
 
     Steps: (1) high-intensity detection: a pixel is a highlight seed when its channel sum
@@ -237,8 +237,9 @@ def remove_specular(image: np.ndarray, *, threshold: float | None = None, dilati
 
     image : (H, W, C) float. threshold : channel-sum level, same units as the image (None: the
     robust default above). intensity : (H, W) float64 ``channel_sum(image)`` when the caller has
-    it (not recomputed). Returns (cleaned image (H, W, C) same dtype, mask (H, W) bool of the
-    replaced pixels). Pixels outside the mask are returned bit for bit unchanged. Limitation: an
+    it (not recomputed). copy : False returns the (finite) input itself when there is nothing to
+    replace (for a caller that will not modify it). Returns (cleaned image (H, W, C) same dtype,
+    mask (H, W) bool of the replaced pixels). Pixels outside the mask are returned bit for bit unchanged. Limitation: an
     image whose brightest 0.1 % is genuinely white (a white-light image of a white target) loses
     that 0.1 % to interpolation; pass an explicit ``threshold`` (e.g. the sensor's clip level).
     """
@@ -259,7 +260,7 @@ def remove_specular(image: np.ndarray, *, threshold: float | None = None, dilati
     else:
         mask = seeds
     if not mask.any():
-        return finite.copy(), mask
+        return (finite.copy() if copy or finite is image else finite), mask
     if mask.all():
         warnings.warn("remove_specular: the whole image is a highlight; nothing to interpolate from, "
                       "returned unchanged", RuntimeWarning, stacklevel=2)
@@ -343,8 +344,8 @@ def _robust_lstsq(D: np.ndarray, y: np.ndarray, passes: int = 2) -> np.ndarray:
     w = np.ones((C, G))
     x = np.zeros((C, B))
     eye = np.eye(B)
-    for _ in range(passes):
-        Dw = D * w[:, :, None]
+    for k in range(passes):
+        Dw = D * w[:, :, None] if k else D  # all weights 1 on the first pass
         A = np.matmul(Dw.transpose(0, 2, 1), D)
         A += eye * np.maximum(1e-12 * np.trace(A, axis1=1, axis2=2) / B, 1e-300)[:, None, None]
         x = np.linalg.solve(A, np.matmul(Dw.transpose(0, 2, 1), y[:, :, None]))[:, :, 0]
@@ -380,25 +381,16 @@ def spot_halos(image: np.ndarray, labels: np.ndarray, centres_px, *, inner_spaci
     image = _finite(check_image(image), where="spot_halos")
     labels = np.asarray(labels)
     uv = np.asarray(centres_px, dtype=np.float64).reshape(-1, 2)
-    sums, area = segment_sums(*labelled_pixels(image, labels), len(uv))
+    sums, area = segment_sums(image, labels, len(uv))
     return fit_halos(image, labels, uv, sums, area, inner_spacings=inner_spacings, reach_spacings=reach_spacings,
                      n_knots=n_knots, n_rounds=n_rounds, block_px=block_px)
 
 
-def labelled_pixels(image: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The pixels of the segments, raster order: (owner (P,) int64 segment index 0..n-1 (label - 1),
-    pixels (P, C) float64 channel values). image : (H, W, C); labels : (H, W) int, 0 background."""
-    lab = np.asarray(labels).ravel()
-    idx = np.flatnonzero(lab)
-    return lab[idx].astype(np.int64) - 1, image.reshape(-1, image.shape[2])[idx].astype(np.float64)
-
-
-def segment_sums(owner: np.ndarray, pixels: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Each segment's summed channel values (n, C) float64 and its area (n,) px, from
-    ``labelled_pixels``."""
-    area = np.bincount(owner, minlength=n).astype(np.float64)
-    sums = np.stack([np.bincount(owner, pixels[:, c], minlength=n) for c in range(pixels.shape[1])], axis=1)
-    return sums.reshape(n, pixels.shape[1]), area
+def segment_sums(image: np.ndarray, labels: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each segment's summed channel values (n, C) float64 and its area (n,) px (float64).
+    image : (H, W, C); labels : (H, W) int, 0 background, 1..n. (Compiled: one pass.)"""
+    return segment_channel_sums(np.ascontiguousarray(labels, dtype=np.int32),
+                                np.ascontiguousarray(image, dtype=np.float32), int(n))
 
 
 def fit_halos(image: np.ndarray, labels: np.ndarray, uv: np.ndarray, sums: np.ndarray, area: np.ndarray, *,
@@ -459,25 +451,9 @@ def _blocks(image, uv, reach_px, block):
     """The image in block x block means (G, C) (row-major, the last partial row/column dropped),
     each block's distance to its nearest spot centre (G,) (inf beyond ``reach_px`` + a block), and
     every (block (E,), spot (E,), distance px (E,)) pair closer than ``reach_px``, spot by spot, each
-    spot's blocks in raster order. All spots at once: a (N, 2n + 1, 2n + 1) window of blocks each."""
-    H, W, C = image.shape
-    nv, nu = H // block, W // block
-    rows = image[:nv * block, :nu * block].reshape(nv, block, nu * block * C).sum(axis=1)  # add whole rows first
-    means = rows.reshape(nv, nu, block, C).sum(axis=2).astype(np.float64) / block**2
-    centre = (block - 1) / 2.0
-    n = int(np.ceil(reach_px / block)) + 1
-    offset = np.arange(-n, n + 1)
-    u, v = uv[:, 0, None, None], uv[:, 1, None, None]
-    jj = (v // block).astype(np.int64) + offset[None, :, None]  # (N, 2n + 1, 1) block rows
-    ii = (u // block).astype(np.int64) + offset[None, None, :]  # (N, 1, 2n + 1) block columns
-    inside = (jj >= 0) & (jj < nv) & (ii >= 0) & (ii < nu)
-    d = np.hypot(ii * block + centre - u, jj * block + centre - v)
-    flat = jj * nu + ii
-    nearest = np.full(nv * nu, np.inf)
-    np.minimum.at(nearest, flat[inside], d[inside])
-    near = inside & (d < reach_px)
-    spots = np.broadcast_to(np.arange(len(uv))[:, None, None], near.shape)
-    return means.reshape(-1, C), nearest, flat[near], spots[near], d[near]
+    spot's blocks in raster order. (Compiled: slrecon._kernels.block_means_and_pairs.)"""
+    return block_means_and_pairs(np.ascontiguousarray(image, dtype=np.float32), np.ascontiguousarray(uv, np.float64),
+                                 float(reach_px), int(block))
 
 
 def _segment_kernel_sums(labels, uv, knots):

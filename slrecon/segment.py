@@ -27,10 +27,11 @@ to 0), smoothed like the paper's pre-processing (Gaussian, sigma 1 px, 7 x 7):
    connected region above the floor that does not rise to f + h (it cannot hold a maximum).
 3. Markers (K = ``n_maxima``): the H-maxima of the clamped s, exactly as
    ``skimage.morphology.h_maxima`` (8-connected plateaus from which every path to a higher plateau
-   dips by >= h, and which rise >= h above the floor); computed with OpenCV dilations for speed
-   (tests check it against skimage).
-4. Basins: marker-controlled watershed (``skimage.segmentation.watershed``) of -s over the pixels
-   above the floor.
+   dips by >= h, and which rise >= h above the floor); computed by a compiled reconstruction
+   (slrecon._kernels; tests check it against skimage).
+4. Basins: marker-controlled watershed of -s over the pixels above the floor, 4-connected: the
+   algorithm of ``skimage.segmentation.watershed``, compiled in slrecon._kernels (tests check
+   they agree).
 5. Mask, the "morphological transform that covers as many spots as possible": in the basin of
    marker k, the pixels with s >= b + mask_fraction x (p_k - b), p_k the marker's height: a
    threshold at a fraction of *each* spot's own height, so dim (blue) spots are covered as well as
@@ -59,9 +60,8 @@ import scipy.sparse as sp
 from scipy import ndimage as ndi
 from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import splu
-from skimage.segmentation import watershed
-
-from slrecon.preprocess import _blur, _finite, channel_sum, check_image, colour_vectors
+from slrecon._kernels import reconstruct_dilation, watershed_4
+from slrecon.preprocess import _blur, _finite, _medians, channel_sum, check_image, colour_vectors
 
 __all__ = ["Segmentation", "SegmentationWarning", "SEGMENT_METHODS", "segment", "segment_ncut",
            "segment_ncut_components", "segment_watershed", "find_foreground", "Foreground",
@@ -151,22 +151,13 @@ def _warn(message: str) -> None:
 
 
 def _h_maxima(s: np.ndarray, h: float, floor: float) -> np.ndarray:
-    """skimage.morphology.h_maxima(max(s, floor), h) (8-connected) by iterated 3x3 OpenCV dilation.
-
-    Reconstruction by dilation of (s - h) under s, started from max(s - h, floor) (which gives the
-    same reconstruction wherever a maximum exists, and converges at once on the background).
+    """skimage.morphology.h_maxima(max(s, floor), h) (8-connected): reconstruction by dilation of
+    (s - h) under s (compiled: slrecon._kernels.reconstruct_dilation), started from
+    max(s - h, floor), which gives the same reconstruction wherever a maximum exists.
     """
     s = np.maximum(s, floor)
     resolution = 2 * np.finfo(np.float64).resolution * np.abs(s)  # as skimage: rounding margin
-    rec = np.maximum(s - h - resolution, floor)
-    kernel = np.ones((3, 3), np.uint8)
-    nxt = np.empty_like(rec)
-    while True:
-        cv2.dilate(rec, kernel, dst=nxt, borderType=cv2.BORDER_REPLICATE)
-        np.minimum(nxt, s, out=nxt)
-        if np.array_equal(nxt, rec):
-            break
-        rec, nxt = nxt, rec
+    rec = reconstruct_dilation(np.maximum(s - h - resolution, floor), s)
     return (s - rec) >= h
 
 
@@ -177,7 +168,7 @@ def _noise_sigma(s: np.ndarray, step: int) -> float:
     if s.shape[1] < 2:
         return 0.0
     d = np.diff(s[::step], axis=1)
-    return 1.4826 * float(np.median(np.abs(d))) / np.sqrt(2.0)
+    return 1.4826 * float(_medians(np.abs(d).ravel())) / np.sqrt(2.0)
 
 
 def _smoothing_gain(sigma: float, ksize: int) -> float:
@@ -217,7 +208,7 @@ def find_foreground(image: np.ndarray, *, smooth_sigma: float = 1.0, ksize: int 
     noise = _noise_sigma(s_full, step) * _smoothing_gain(smooth_sigma, ksize)  # before clipping at 0
     np.maximum(s_full, 0.0, out=s_full)
     s_sm = _blur(s_full, smooth_sigma, ksize) if smooth_sigma > 0 else s_full.copy()
-    background = float(np.median(s_sm[::step, ::step]))
+    background = float(_medians(s_sm[::step, ::step].ravel()))
     top = float(s_sm.max())
     precision = 1e-6 * abs(top)  # ~16 float32 ulps: smoothing rounding is not a maximum
     h = max(h_rel * (top - background), noise_k * noise, precision)
@@ -264,7 +255,7 @@ def find_foreground(image: np.ndarray, *, smooth_sigma: float = 1.0, ksize: int 
     order = np.lexsort(((pr - maxima_rc[lab, 0]) ** 2 + (pc - maxima_rc[lab, 1]) ** 2, lab))
     first = order[np.searchsorted(lab[order], np.arange(k))]
     marker_rc = np.stack([pr[first], pc[first]], axis=1).astype(np.int64)
-    basins = watershed(-s_c, markers, mask=s_c > floor).astype(np.int32)
+    basins = watershed_4(-s_c, markers, (s_c > floor).view(np.int8))
     peak = s_c[marker_rc[:, 0], marker_rc[:, 1]]  # a plateau's pixels are equal (to rounding)
     level = np.concatenate([[np.inf], background + mask_fraction * (peak - background)])
     centroid_level = background + max(CENTROID_FRACTION, mask_fraction) * (peak - background)
@@ -317,8 +308,8 @@ def _finalise(fg: Foreground, labels_crop: np.ndarray, full_shape: tuple[int, in
     u = np.bincount(which, w * cc, minlength=n + 1)[1:] / total + c0
     v = np.bincount(which, w * rr, minlength=n + 1)[1:] / total + r0
     intensity = np.bincount(which, s, minlength=n + 1)[1:]
-    pix = fg.image[rr, cc].astype(np.float64)
-    colour_sum = np.stack([np.bincount(which, pix[:, c], minlength=n + 1)[1:] for c in range(pix.shape[1])], axis=1)
+    pix = np.ascontiguousarray(fg.image[rr, cc].T, dtype=np.float64)  # (C, pixels): each channel contiguous
+    colour_sum = np.stack([np.bincount(which, pix[c], minlength=n + 1)[1:] for c in range(len(pix))], axis=1)
     labels = np.zeros(full_shape, dtype=np.int32)
     labels[rr + r0, cc + c0] = which
     maxima_px = fg.maxima_rc[:, ::-1] + np.array([c0, r0], dtype=np.float64)

@@ -135,3 +135,82 @@ def test_polyline_distance_whole_search_matches_the_definition():
             d, s, tt = _polyline_reference(uv[n], lines[f])
             assert dist[n, f] == pytest.approx(d, rel=1e-12, abs=1e-12)
             assert seg[n, f] == s and t[n, f] == pytest.approx(tt, abs=1e-12)
+
+
+def _smooth_random(rng, h, w):
+    import cv2
+
+    img = rng.random((h, w))
+    return cv2.GaussianBlur(img, (7, 7), 2.0) if min(h, w) > 3 else img
+
+
+def test_reconstruction_by_dilation_equals_skimage():
+    """Reconstruction copies values, never computes them: equality is exact."""
+    from skimage.morphology import reconstruction
+
+    from slrecon._kernels import reconstruct_dilation
+
+    rng = np.random.default_rng(1)
+    for _ in range(40):
+        h, w = rng.integers(1, 50, 2)
+        img = _smooth_random(rng, h, w)
+        marker = img - rng.uniform(0.0, 0.1)
+        ours = reconstruct_dilation(marker, img)
+        assert np.array_equal(ours, reconstruction(marker, img, method="dilation", footprint=np.ones((3, 3))))
+
+
+def test_watershed_equals_skimage():
+    """Random smooth heights (no ties), 1-5 markers anywhere (outside the mask: dropped), masks of
+    40-100 % of the pixels: the labels must be skimage's exactly."""
+    from skimage.segmentation import watershed
+
+    from slrecon._kernels import watershed_4
+
+    rng = np.random.default_rng(2)
+    for _ in range(120):
+        h, w = rng.integers(1, 50, 2)
+        img = _smooth_random(rng, h, w)
+        markers = np.zeros((h, w), np.int32)
+        k = min(int(rng.integers(1, 6)), h * w)
+        markers.flat[rng.choice(h * w, k, replace=False)] = np.arange(1, k + 1)
+        mask = img > np.quantile(img, rng.uniform(0.0, 0.6))
+        ours = watershed_4(-img, markers, mask.view(np.int8))
+        assert np.array_equal(ours, watershed(-img, markers, mask=mask))
+
+
+def test_segment_sums_spread_and_block_means_match_numpy():
+    """Per-segment sums and colour spread, block means and block-spot pairs against their numpy
+    definitions (sums in float64 of float32 pixels: 1e-12 relative)."""
+    from slrecon._kernels import block_means_and_pairs, segment_channel_sums, segment_colour_spread
+
+    rng = np.random.default_rng(7)
+    H, W, C, n = 37, 50, 4, 6
+    image = rng.random((H, W, C)).astype(np.float32)
+    labels = rng.integers(0, n + 1, (H, W)).astype(np.int32)
+    sums, area = segment_channel_sums(labels, image, n)
+    x = image.reshape(-1, C).astype(np.float64)
+    lab = labels.ravel()
+    for k in range(n):
+        np.testing.assert_allclose(sums[k], x[lab == k + 1].sum(axis=0), rtol=1e-12)
+        assert area[k] == np.sum(lab == k + 1)
+    scale = rng.uniform(0.5, 2.0, C)
+    col = sums * scale / np.linalg.norm(sums * scale, axis=1, keepdims=True)
+    spread = segment_colour_spread(labels, image, scale, col)
+    for k in range(n):
+        xs = x[lab == k + 1] * scale
+        perp = xs - (xs @ col[k])[:, None] * col[k]
+        assert spread[k] == pytest.approx(np.sum(perp**2), rel=1e-10)
+    block, reach = 4, 9.0
+    uv = rng.uniform(0, [W, H], (5, 2))
+    means, nearest, rows, spots, dist = block_means_and_pairs(image, uv, reach, block)
+    nv, nu = H // block, W // block
+    want = image[:nv * block, :nu * block].astype(np.float64).reshape(nv, block, nu, block, C).mean(axis=(1, 3))
+    np.testing.assert_allclose(means, want.reshape(-1, C), rtol=1e-12)
+    jj, ii = np.divmod(np.arange(nv * nu), nu)
+    d = np.hypot(ii[None] * block + 1.5 - uv[:, :1], jj[None] * block + 1.5 - uv[:, 1:])  # (spots, blocks)
+    close = d < reach
+    assert np.array_equal(spots, np.nonzero(close)[0]) and np.array_equal(rows, np.nonzero(close)[1])
+    np.testing.assert_allclose(dist, d[close], rtol=1e-12)
+    near_enough = np.isfinite(nearest)
+    np.testing.assert_allclose(nearest[near_enough], d.min(axis=0)[near_enough], rtol=1e-12)
+    assert np.all(d.min(axis=0)[~near_enough] >= reach)  # blocks left at inf are beyond the reach

@@ -55,7 +55,7 @@ def _match(found: np.ndarray, truth: np.ndarray, radius: float = 2.0) -> tuple[n
 # --- the foreground stage ---------------------------------------------------------------------------------
 
 def test_h_maxima_equals_skimage():
-    """The OpenCV reconstruction gives exactly skimage.morphology.h_maxima of the floor-clamped image."""
+    """The compiled reconstruction gives exactly skimage.morphology.h_maxima of the floor-clamped image."""
     rng = np.random.default_rng(11)
     for _ in range(6):  # bounded randomized: smooth random landscapes, random h and floor
         s = ndi.gaussian_filter(rng.normal(size=(int(rng.integers(20, 60)), int(rng.integers(20, 60)))), 2.0)
