@@ -136,21 +136,20 @@ def delaunay_neighbours(points, *, max_edge_factor: float | None = 2.5) -> list[
     p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
     n = len(p)
     ok = np.flatnonzero(np.all(np.isfinite(p), axis=1))
-    edges: set[tuple[int, int]] = set()
+    e = np.zeros((0, 2), dtype=np.int64)
     if len(ok) >= 3:
         try:
-            tri = Delaunay(p[ok])
-            for s in tri.simplices:
-                a, b, c = ok[s]
-                edges.update({(min(a, b), max(a, b)), (min(b, c), max(b, c)), (min(a, c), max(a, c))})
+            t = ok[Delaunay(p[ok]).simplices]  # (T, 3) point indices
+            e = np.sort(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [0, 2]]]), axis=1)
+            e = np.unique(e, axis=0)  # each edge once, sorted (a < b)
         except QhullError:
             pass
-    if not edges and len(ok) >= 2:  # collinear or 2 points: chain along the main axis
+    if not len(e) and len(ok) >= 2:  # collinear or 2 points: chain along the main axis
         q = p[ok] - p[ok].mean(axis=0)
         axis = np.linalg.svd(q, full_matrices=False)[2][0]
         order = ok[np.argsort(q @ axis)]
-        edges = {(min(a, b), max(a, b)) for a, b in zip(order[:-1], order[1:])}
-    e = np.array(sorted(edges), dtype=np.int64).reshape(-1, 2)
+        e = np.unique(np.sort(np.stack([order[:-1], order[1:]], axis=1), axis=1), axis=0)
+    e = e.astype(np.int64).reshape(-1, 2)
     if len(e) and max_edge_factor is not None:
         length = np.linalg.norm(p[e[:, 0]] - p[e[:, 1]], axis=1)
         inc = np.concatenate([e[:, 0], e[:, 1]])
@@ -164,19 +163,12 @@ def delaunay_neighbours(points, *, max_edge_factor: float | None = 2.5) -> list[
         mid = (start + stop - 1) // 2
         typical[has] = 0.5 * (ln2[mid[has]] + ln2[(start + stop)[has] // 2])  # median incident edge
         e = e[length <= max_edge_factor * np.minimum(typical[e[:, 0]], typical[e[:, 1]])]
-    nbrs: list[list[int]] = [[] for _ in range(n)]
-    for a, b in e:
-        nbrs[a].append(b)
-        nbrs[b].append(a)
-    out = []
-    for i in range(n):
-        if not nbrs[i]:
-            out.append(np.zeros(0, dtype=np.int64))
-            continue
-        j = np.array(nbrs[i], dtype=np.int64)
-        d = p[j] - p[i]
-        out.append(j[np.argsort(np.arctan2(d[:, 1], d[:, 0]), kind="stable")])
-    return out
+    # both directions of every edge, in edge order; sorted by point, then angle (stable: ties keep edge order)
+    src = np.stack([e[:, 0], e[:, 1]], axis=1).ravel()
+    dst = np.stack([e[:, 1], e[:, 0]], axis=1).ravel()
+    d = p[dst] - p[src]
+    order = np.lexsort((np.arctan2(d[:, 1], d[:, 0]), src))
+    return np.split(dst[order], np.cumsum(np.bincount(src, minlength=n))[:-1]) if n else []
 
 
 #: each reference pattern's Delaunay neighbours, per max_edge_factor (a pattern is not modified after it is
@@ -191,6 +183,34 @@ def _reference_neighbours(ref: ReferencePattern, max_edge_factor: float | None) 
         pts = np.where(ref.valid[:, None], ref.uv_px, np.nan)
         per_factor[max_edge_factor] = delaunay_neighbours(pts, max_edge_factor=max_edge_factor)
     return per_factor[max_edge_factor]
+
+
+def _padded(lists: list[np.ndarray], width: int) -> np.ndarray:
+    """(len(lists), width) int64: each index list left-aligned, padded with -1."""
+    count = np.array([len(x) for x in lists], dtype=np.int64)
+    out = np.full((len(lists), width), -1, dtype=np.int64)
+    if count.sum():
+        rows = np.repeat(np.arange(len(lists)), count)
+        out[rows, np.arange(rows.size) - np.repeat(np.cumsum(count) - count, count)] = np.concatenate(lists)
+    return out
+
+
+def _neighbour_spacing(uv: np.ndarray, nbrs: list[np.ndarray]) -> np.ndarray:
+    """(N,) median distance of each point to its neighbours (NaN: none), as np.median per point."""
+    n = len(nbrs)
+    count = np.array([len(x) for x in nbrs], dtype=np.int64)
+    out = np.full(n, np.nan)
+    if not count.sum():
+        return out
+    src = np.repeat(np.arange(n), count)
+    length = np.linalg.norm(uv[np.concatenate(nbrs)] - uv[src], axis=1)
+    length = length[np.lexsort((length, src))]
+    start = np.cumsum(count) - count
+    has = count > 0
+    lo = start + (count - 1) // 2
+    hi = start + count // 2
+    out[has] = (length[lo[has]] + length[hi[has]]) / 2.0  # = the middle value for an odd count
+    return out
 
 
 def neighbour_stacks(colours, neighbours) -> list[np.ndarray]:
@@ -292,8 +312,7 @@ class _State:
         self.px_per_inverse_depth = float(ref.calibration.K[0, 0] * max(np.hypot(c[0], c[1]), 1e-9))
         self.nbrs = delaunay_neighbours(uv, max_edge_factor=opts.max_edge_factor)
         self.ref_nbrs = _reference_neighbours(ref, opts.max_edge_factor)
-        self.spacing = np.array([np.median(np.linalg.norm(uv[n] - uv[i], axis=1)) if len(n) else np.nan
-                                 for i, n in enumerate(self.nbrs)])
+        self.spacing = _neighbour_spacing(uv, self.nbrs)
         good = np.isfinite(self.spacing)
         fallback = float(np.median(self.spacing[good])) if good.any() else 1.0
         self.spacing = np.where(good, self.spacing, fallback)
@@ -338,11 +357,8 @@ class _State:
             return 0
         spots = free_s[rows]
         M = max(max((len(n) for n in self.nbrs), default=0), max((len(n) for n in self.ref_nbrs), default=0), 1)
-        a = np.full((len(spots), M), -1, dtype=np.int64)
-        b = np.full((len(spots), M), -1, dtype=np.int64)
-        for r, (s, f) in enumerate(zip(spots, fibres)):
-            a[r, :len(self.nbrs[s])] = self.nbrs[s]
-            b[r, :len(self.ref_nbrs[f])] = self.ref_nbrs[f]
+        a = _padded(self.nbrs, M)[spots]
+        b = _padded(self.ref_nbrs, M)[fibres]
         st_cost, support = stack_costs(a, b, self.colour_cost, cap=o.stack_cap)  # inf off the epipolar candidates
         total = cc[rows, fibres] + st_cost
         n_vec = 1 + np.maximum((a >= 0).sum(1), (b >= 0).sum(1))
@@ -503,6 +519,8 @@ class _State:
         """(N,) leave-one-out registration residual (spacings) of each identified spot: its distance
         to its own fibre's position predicted from its identified neighbours without it (NaN: fewer
         than 2 identified Delaunay neighbours)."""
+        if self.o.registration == "image":
+            return self._loo_residuals_image()
         res = np.full(self.N, np.nan)
         gsim = self._global_similarity()
         for s in np.flatnonzero(self.fibre >= 0):
@@ -513,6 +531,70 @@ class _State:
             if pred is None:
                 continue
             res[s] = np.linalg.norm(pred[0] - self.uv[s]) / self.spacing[s]
+        return res
+
+    def _loo_residuals_image(self):
+        """``loo_residuals`` for registration="image", all spots at once: the same support (the
+        identified Delaunay neighbours, nearest 8), the affine fit where >= 3 of them spread in 2-D,
+        else the similarity; least squares by normal equations (equal to ``predict``'s to rounding)."""
+        res = np.full(self.N, np.nan)
+        ident = self.fibre >= 0
+        spots = np.flatnonzero(ident)
+        if spots.size == 0:
+            return res
+        M = max(len(n) for n in self.nbrs) if self.nbrs else 0
+        nb = _padded(self.nbrs, max(M, 1))[spots]                    # (S, M)
+        ok = nb >= 0
+        ok[ok] = ident[nb[ok]]                                       # identified neighbours only
+        n_first = ok.sum(axis=1)
+        use = n_first >= 2
+        spots, nb, ok = spots[use], nb[use], ok[use]
+        if spots.size == 0:
+            return res
+        # the nearest 8 identified neighbours (ties: the lower index first, as _support)
+        by_index = np.argsort(np.where(ok, nb, self.N), axis=1, kind="stable")
+        nb, ok = np.take_along_axis(nb, by_index, axis=1), np.take_along_axis(ok, by_index, axis=1)
+        dist = np.where(ok, np.linalg.norm(self.uv[np.maximum(nb, 0)] - self.uv[spots, None], axis=2), np.inf)
+        order = np.argsort(dist, axis=1, kind="stable")[:, :8]
+        nb = np.take_along_axis(nb, order, axis=1)
+        ok = np.take_along_axis(ok, order, axis=1)
+        k = ok.sum(axis=1)
+        w = ok.astype(np.float64)
+        src = np.where(ok[..., None], self.ref_uv[self.fibre[np.maximum(nb, 0)]], 0.0)  # (S, 8, 2)
+        dst = np.where(ok[..., None], self.uv[np.maximum(nb, 0)], 0.0)
+        target = self.ref_uv[self.fibre[spots]]                      # (S, 2) the spot's own fibre
+        ms = src.sum(axis=1) / k[:, None]
+        md = dst.sum(axis=1) / k[:, None]
+        a = (src - ms[:, None]) * w[..., None]
+        b = (dst - md[:, None]) * w[..., None]
+        # affine where >= 3 points spread in 2-D (singular values of the centred source, as _fit_affine)
+        cov = np.einsum("sni,snj->sij", a, a)
+        tr, det = cov[:, 0, 0] + cov[:, 1, 1], cov[:, 0, 0] * cov[:, 1, 1] - cov[:, 0, 1] ** 2
+        root = np.sqrt(np.maximum(tr**2 / 4 - det, 0.0))
+        sv0, sv1 = np.sqrt(np.maximum(tr / 2 + root, 0.0)), np.sqrt(np.maximum(tr / 2 - root, 0.0))
+        affine = (k >= 3) & ~((sv1 < 0.35 * sv0) | (sv1 < 1e-9))
+        pred = np.full((len(spots), 2), np.nan)
+        if affine.any():
+            A = cov[affine]
+            rhs = np.einsum("sni,snj->sij", a[affine], b[affine])    # (S, 2, 2): a^T b
+            lin = np.linalg.solve(A, rhs)                            # dst - md = (src - ms) @ lin
+            pred[affine] = md[affine] + np.einsum("si,sij->sj", target[affine] - ms[affine], lin)
+        var = np.einsum("sni,sni->s", a, a)
+        sim = ~affine & (var > 1e-12)
+        if sim.any():
+            sxx = np.einsum("sn,sn->s", a[sim, :, 0], b[sim, :, 0]) + np.einsum("sn,sn->s", a[sim, :, 1], b[sim, :, 1])
+            sxy = np.einsum("sn,sn->s", a[sim, :, 0], b[sim, :, 1]) - np.einsum("sn,sn->s", a[sim, :, 1], b[sim, :, 0])
+            c, s_ = sxx / var[sim], sxy / var[sim]
+            t = target[sim] - ms[sim]
+            pred[sim] = md[sim] + np.stack([c * t[:, 0] - s_ * t[:, 1], s_ * t[:, 0] + c * t[:, 1]], axis=1)
+        degenerate = ~affine & ~sim  # all sources at one point: the global similarity, as predict
+        gsim = self._global_similarity() if degenerate.any() else None
+        if gsim is not None:
+            A = gsim[:, :2]
+            first = np.take_along_axis(src, np.argmax(ok, axis=1)[:, None, None], axis=1)[:, 0]
+            firstd = np.take_along_axis(dst, np.argmax(ok, axis=1)[:, None, None], axis=1)[:, 0]
+            pred[degenerate] = (target[degenerate] - first[degenerate]) @ A.T + firstd[degenerate]
+        res[spots] = np.linalg.norm(pred - self.uv[spots], axis=1) / self.spacing[spots]
         return res
 
     # --- step 4b ---
