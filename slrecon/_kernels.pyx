@@ -549,3 +549,97 @@ def block_means_and_pairs(const float[:, :, ::1] image, const double[:, ::1] uv,
                     R[e], S[e], D[e] = g, k, d
                     e += 1
     return means, nearest, rows[:e].copy(), spots[:e].copy(), dist[:e].copy()
+
+
+def gap_design(const int64_t[::1] gap, const int64_t[::1] spot, const int64_t[::1] knot, const double[::1] t,
+               const double[:, ::1] P, Py_ssize_t n_gap, Py_ssize_t B):
+    """The halo model's design tensor D[c, g, b] = sum over pairs (g, k) of P[k, c] phi_b(d_gk), phi_b
+    the hat function of knot b (weights 1 - t at ``knot``, t at knot + 1; the last knot, where the
+    kernel is 0, has no column). Pairs: gap block g (E,), spot k (E,), knot (E,), t (E,).
+    P : (N, C). Returns (C, n_gap, B) float64."""
+    cdef Py_ssize_t E = gap.shape[0], C = P.shape[1], e, c, g, b
+    cdef double w0, w1, p
+    out = np.zeros((C, n_gap, B))
+    cdef double[:, :, ::1] D = out
+    for c in range(C):
+        for e in range(E):
+            g, b = gap[e], knot[e]
+            p = P[spot[e], c]
+            D[c, g, b] += p * (1.0 - t[e])
+            if b + 1 < B:
+                D[c, g, b + 1] += p * t[e]
+    return out
+
+
+def segment_measures(const int32_t[:, ::1] labels, const double[:, ::1] s, const double[::1] level,
+                     const float[:, :, ::1] image, Py_ssize_t k):
+    """Per label 1..k, in one raster pass: pixel count, intensity sum (of ``s``), centroid sums with
+    weights w = max(s - level[label - 1], 0) (sum w, sum w x column, sum w x row), the unweighted
+    column and row sums (for a plain mean), and the channel sums of ``image`` (H, W, C).
+    Returns (count (k,), intensity (k,), weighted (k, 3), plain (k, 2), channels (k, C)), float64."""
+    cdef Py_ssize_t H = labels.shape[0], W = labels.shape[1], C = image.shape[2], i, j, c, m
+    cdef double w
+    count = np.zeros(k)
+    intensity = np.zeros(k)
+    weighted = np.zeros((k, 3))
+    plain = np.zeros((k, 2))
+    channels = np.zeros((k, C))
+    cdef double[::1] n_ = count, s_ = intensity
+    cdef double[:, ::1] w_ = weighted, p_ = plain, c_ = channels
+    for j in range(H):
+        for i in range(W):
+            m = labels[j, i] - 1
+            if m < 0 or m >= k:
+                continue
+            n_[m] += 1.0
+            s_[m] += s[j, i]
+            w = s[j, i] - level[m]
+            if w > 0.0:
+                w_[m, 0] += w
+                w_[m, 1] += w * i
+                w_[m, 2] += w * j
+            p_[m, 0] += i
+            p_[m, 1] += j
+            for c in range(C):
+                c_[m, c] += image[j, i, c]
+    return count, intensity, weighted, plain, channels
+
+
+def regions_rising_to(const double[:, ::1] s, double floor, double level):
+    """The pixels of the 8-connected regions of s > floor whose maximum reaches ``level``
+    (flood fill of each region, its pixels kept when its maximum is >= level). Returns (H, W) bool."""
+    cdef Py_ssize_t H = s.shape[0], W = s.shape[1], i, j, di, dj, ni, nj, head, tail, q, p
+    cdef double top
+    out = np.zeros((H, W), dtype=np.bool_)
+    if H == 0 or W == 0:
+        return out
+    cdef char[:, ::1] keep = out.view(np.int8)
+    cdef char[:, ::1] seen = np.zeros((H, W), dtype=np.int8)
+    cdef Py_ssize_t[::1] queue = np.empty(H * W, dtype=np.intp)
+    for j in range(H):
+        for i in range(W):
+            if seen[j, i] or not s[j, i] > floor:
+                continue
+            seen[j, i] = 1
+            queue[0] = j * W + i
+            head, tail = 0, 1
+            top = s[j, i]
+            while head < tail:
+                p = queue[head]
+                head += 1
+                nj, ni = p // W, p % W
+                if s[nj, ni] > top:
+                    top = s[nj, ni]
+                for dj in range(-1, 2):
+                    if nj + dj < 0 or nj + dj >= H:
+                        continue
+                    for di in range(-1, 2):
+                        if ni + di < 0 or ni + di >= W or seen[nj + dj, ni + di] or not s[nj + dj, ni + di] > floor:
+                            continue
+                        seen[nj + dj, ni + di] = 1
+                        queue[tail] = (nj + dj) * W + ni + di
+                        tail += 1
+            if top >= level:
+                for q in range(tail):
+                    keep[queue[q] // W, queue[q] % W] = 1
+    return out

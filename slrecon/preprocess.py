@@ -28,10 +28,9 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from slrecon._kernels import block_means_and_pairs, halo_pair_sums, segment_channel_sums
+from slrecon._kernels import block_means_and_pairs, gap_design, halo_pair_sums, segment_channel_sums
 
 __all__ = ["check_image", "remove_specular", "smooth", "colour_vectors", "spectral_angle", "spot_halos", "SpotHalos",
            "segment_sums", "fit_halos",
@@ -419,18 +418,15 @@ def fit_halos(image: np.ndarray, labels: np.ndarray, uv: np.ndarray, sums: np.nd
     y_c = np.ascontiguousarray((means[is_gap] - background).T)  # (C, gaps)
     keep = is_gap[rows]
     gap_rows, gap_spot = (np.cumsum(is_gap) - 1)[rows[keep]], spots[keep]
-    # gap design: (block, knot) rows x spots, so that (M @ P)[(g, b), c] = sum_k P_kc phi_b(d_gk)
+    # gap design D[c, g, b] = sum_k P_kc phi_b(d_gk) (compiled: slrecon._kernels.gap_design)
     b, t = _hat_weights(dist[keep], knots)
-    inner = b + 1 < B  # the last knot (tau = 0) has no column
-    M = sp.csr_matrix((np.concatenate([1.0 - t, t[inner]]),
-                       (np.concatenate([gap_rows * B + b, (gap_rows * B + b + 1)[inner]]),
-                        np.concatenate([gap_spot, gap_spot[inner]]))), shape=(n_gap * B, N))
+    gap_rows, gap_spot = np.ascontiguousarray(gap_rows, dtype=np.int64), np.ascontiguousarray(gap_spot, dtype=np.int64)
     pj, pk, Q = _segment_kernel_sums(labels, uv, knots)
     P = S.copy()
     tau = np.zeros((C, B))
     halo = np.zeros_like(S)
     for _ in range(n_rounds):
-        D = np.ascontiguousarray((M @ P).reshape(n_gap, B, C).transpose(2, 0, 1))  # (C, gaps, B)
+        D = gap_design(gap_rows, gap_spot, b, t, np.ascontiguousarray(P), n_gap, B)  # (C, gaps, B)
         tau = _robust_lstsq(D, y_c)
         contrib = (Q @ tau.T) * P[pk]  # (pairs, C)
         halo = np.stack([np.bincount(pj, contrib[:, c], minlength=N) for c in range(C)], axis=1)

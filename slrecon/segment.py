@@ -60,7 +60,7 @@ import scipy.sparse as sp
 from scipy import ndimage as ndi
 from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import splu
-from slrecon._kernels import reconstruct_dilation, watershed_4
+from slrecon._kernels import reconstruct_dilation, regions_rising_to, segment_measures, watershed_4
 from slrecon.preprocess import _blur, _finite, _medians, channel_sum, check_image, colour_vectors
 
 __all__ = ["Segmentation", "SegmentationWarning", "SEGMENT_METHODS", "segment", "segment_ncut",
@@ -167,8 +167,24 @@ def _noise_sigma(s: np.ndarray, step: int) -> float:
     smooth backgrounds and the spots (a minority of pixels), so this sees only the noise."""
     if s.shape[1] < 2:
         return 0.0
-    d = np.diff(s[::step], axis=1)
-    return 1.4826 * float(_medians(np.abs(d).ravel())) / np.sqrt(2.0)
+    d = np.abs(np.diff(s[::step], axis=1)).ravel()
+    return 1.4826 * _median_nonnegative(d) / np.sqrt(2.0)
+
+
+def _median_nonnegative(d: np.ndarray) -> float:
+    """np.median of a finite 1-D array >= 0 with many exact zeros (a clipped or flat image's
+    differences): the zeros are the lowest ranks, so only the positive values are partitioned
+    (np.partition slows down ~10x on so many ties)."""
+    n = d.size
+    positive = d[d > 0]
+    zeros = n - positive.size
+    lo, hi = (n - 1) // 2, n // 2
+    if hi < zeros:
+        return 0.0
+    part = np.partition(positive, max(lo - zeros, 0))
+    below = 0.0 if lo < zeros else float(part[lo - zeros])
+    above = float(part[hi - zeros]) if hi == lo else float(part[max(lo - zeros, 0) + (lo >= zeros):].min())
+    return (below + above) / 2.0
 
 
 def _smoothing_gain(sigma: float, ksize: int) -> float:
@@ -224,13 +240,7 @@ def find_foreground(image: np.ndarray, *, smooth_sigma: float = 1.0, ksize: int 
     # Regions above the floor are independent (any path between two of them dips to the floor), and
     # one can hold an H-maximum only if it rises >= h above the floor: keep those, clamp the rest
     # (isolated noise blips) to the floor, and work in the box around the kept ones.
-    regions, n_regions = ndi.label(s_sm > floor, structure=_CONN8)
-    inside = regions > 0
-    region_max = np.full(n_regions + 1, -np.inf)
-    np.maximum.at(region_max, regions[inside], s_sm[inside])
-    kept = region_max >= floor + h
-    kept[0] = False
-    above = kept[regions]
+    above = regions_rising_to(s_sm, floor, floor + h)  # 8-connected (compiled flood fill)
     rows, cols = np.flatnonzero(above.any(axis=1)), np.flatnonzero(above.any(axis=0))
     if rows.size == 0:
         _warn(f"{where}: no spots: nothing rises h = {h:.3g} above the floor {floor:.3g}")
@@ -282,36 +292,28 @@ def _empty(image: np.ndarray, method: str, n_maxima: int = 0) -> Segmentation:
 def _finalise(fg: Foreground, labels_crop: np.ndarray, full_shape: tuple[int, int], method: str) -> Segmentation:
     """Compact the labels (keeping marker order), measure each spot, paste into the full frame."""
     k = fg.n_maxima
-    idx = np.flatnonzero(labels_crop)
-    raw = labels_crop.ravel()[idx]  # marker index 1..K of each labelled pixel
-    present = np.bincount(raw, minlength=k + 1) > 0
-    present[0] = False
-    new_id = np.zeros(k + 1, dtype=np.int32)
-    new_id[present] = np.arange(1, present.sum() + 1, dtype=np.int32)
-    which = new_id[raw]
-    n = int(present.sum())
-    r0, _, c0, _ = fg.crop
-    width = labels_crop.shape[1]
+    r0, r1, c0, c1 = fg.crop
     # Centroid weights: the un-smoothed intensity above the spot's half maximum (CENTROID_FRACTION).
     # They fall to 0 inside the mask, so neither the mask's pixel staircase nor where two methods cut
     # between touching spots moves the centroid, and neighbours' halos (subsurface light) and a
-    # background pedestal do not pull it off the beam's centre.
-    s = fg.s.ravel()[idx]
-    w = np.maximum(s - fg.centroid_level[raw - 1], 0.0)
-    rr, cc = np.divmod(idx, width)
-    total = np.bincount(which, w, minlength=n + 1)[1:]
-    flat = total <= 0  # no pixel above the level (a cluster on another spot's flank): plain mean
-    if flat.any():
-        w = np.where(flat[which - 1], 1.0, w)
-        total = np.bincount(which, w, minlength=n + 1)[1:]
-    area = np.bincount(which, minlength=n + 1)[1:].astype(np.int64)
-    u = np.bincount(which, w * cc, minlength=n + 1)[1:] / total + c0
-    v = np.bincount(which, w * rr, minlength=n + 1)[1:] / total + r0
-    intensity = np.bincount(which, s, minlength=n + 1)[1:]
-    pix = np.ascontiguousarray(fg.image[rr, cc].T, dtype=np.float64)  # (C, pixels): each channel contiguous
-    colour_sum = np.stack([np.bincount(which, pix[c], minlength=n + 1)[1:] for c in range(len(pix))], axis=1)
+    # background pedestal do not pull it off the beam's centre. A cluster with no pixel above its
+    # level (on another spot's flank) takes the plain mean. (Compiled: one pass over the crop.)
+    count, intensity, weighted, plain, colour_sum = segment_measures(
+        np.ascontiguousarray(labels_crop, dtype=np.int32), np.ascontiguousarray(fg.s, dtype=np.float64),
+        np.ascontiguousarray(fg.centroid_level, dtype=np.float64), np.ascontiguousarray(fg.image, np.float32), k)
+    present = count > 0  # marker order kept, empty clusters dropped
+    n = int(present.sum())
+    new_id = np.zeros(k + 1, dtype=np.int32)
+    new_id[1:][present] = np.arange(1, n + 1, dtype=np.int32)
+    count, intensity, weighted, plain, colour_sum = (x[present] for x in (count, intensity, weighted, plain,
+                                                                           colour_sum))
+    flat = weighted[:, 0] <= 0
+    total = np.where(flat, count, weighted[:, 0])
+    u = np.where(flat, plain[:, 0], weighted[:, 1]) / total + c0
+    v = np.where(flat, plain[:, 1], weighted[:, 2]) / total + r0
+    area = count.astype(np.int64)
     labels = np.zeros(full_shape, dtype=np.int32)
-    labels[rr + r0, cc + c0] = which
+    labels[r0:r1, c0:c1] = new_id[labels_crop]
     maxima_px = fg.maxima_rc[:, ::-1] + np.array([c0, r0], dtype=np.float64)
     big = area > max(_MAX_SPOT_FRACTION * full_shape[0] * full_shape[1], _MAX_SPOT_PX)
     if big.any():

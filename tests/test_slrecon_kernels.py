@@ -214,3 +214,56 @@ def test_segment_sums_spread_and_block_means_match_numpy():
     near_enough = np.isfinite(nearest)
     np.testing.assert_allclose(nearest[near_enough], d.min(axis=0)[near_enough], rtol=1e-12)
     assert np.all(d.min(axis=0)[~near_enough] >= reach)  # blocks left at inf are beyond the reach
+
+
+def test_gap_design_is_the_hat_function_sum():
+    """D[c, g, b] = sum_k P[k, c] phi_b(d_gk): built here from its definition with dense arrays."""
+    from slrecon._kernels import gap_design
+
+    rng = np.random.default_rng(8)
+    E, N, C, G, B = 300, 7, 3, 20, 5
+    gap = rng.integers(0, G, E)
+    spot = rng.integers(0, N, E)
+    knot = rng.integers(0, B, E)  # knot B - 1: its right neighbour (the zero knot) has no column
+    t = rng.random(E)
+    P = rng.normal(size=(N, C))
+    want = np.zeros((C, G, B + 1))
+    for e in range(E):
+        want[:, gap[e], knot[e]] += P[spot[e]] * (1 - t[e])
+        want[:, gap[e], knot[e] + 1] += P[spot[e]] * t[e]
+    got = gap_design(gap, spot, knot, t, P, G, B)
+    np.testing.assert_allclose(got, want[:, :, :B], rtol=1e-12, atol=1e-12)
+
+
+def test_regions_rising_to_and_segment_measures_match_scipy():
+    """The foreground's region test against scipy's 8-connected labelling, and the per-segment
+    measures against bincounts (1e-12 relative)."""
+    from scipy import ndimage as ndi
+
+    from slrecon._kernels import regions_rising_to, segment_measures
+
+    rng = np.random.default_rng(9)
+    for _ in range(20):
+        h, w = rng.integers(1, 40, 2)
+        s = _smooth_random(rng, h, w)
+        floor, level = np.quantile(s, 0.5), np.quantile(s, 0.9)
+        regions, n = ndi.label(s > floor, structure=np.ones((3, 3)))
+        top = ndi.maximum(s, regions, np.arange(1, n + 1)) if n else np.zeros(0)
+        want = np.isin(regions, 1 + np.flatnonzero(top >= level))
+        assert np.array_equal(regions_rising_to(s, floor, level), want)
+    H, W, C, k = 30, 40, 3, 5
+    labels = rng.integers(0, k + 1, (H, W)).astype(np.int32)
+    labels[labels == 3] = 0  # label 3 empty
+    s = rng.random((H, W))
+    level = rng.uniform(0.3, 0.7, k)
+    image = rng.random((H, W, C)).astype(np.float32)
+    count, intensity, weighted, plain, channels = segment_measures(labels, s, level, image, k)
+    jj, ii = np.mgrid[:H, :W]
+    for m in range(k):
+        px = labels == m + 1
+        wgt = np.maximum(s[px] - level[m], 0.0)
+        assert count[m] == px.sum()
+        np.testing.assert_allclose([intensity[m], *weighted[m], *plain[m]],
+                                   [s[px].sum(), wgt.sum(), (wgt * ii[px]).sum(), (wgt * jj[px]).sum(),
+                                    ii[px].sum(), jj[px].sum()], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(channels[m], image[px].astype(np.float64).sum(axis=0), rtol=1e-12, atol=1e-12)

@@ -376,3 +376,14 @@ def test_half_saturated_image_warns(method):
     seg, caught = _run(method, image)
     assert seg.n_spots <= 1
     assert any("larger than" in str(w.message) or "no spots" in str(w.message) for w in caught)
+
+
+def test_noise_median_with_many_zeros_equals_numpys():
+    """The noise estimate's median skips the exact zeros of a clipped image (np.partition is slow
+    on ties); it must equal np.median to the bit, whatever the share of zeros."""
+    rng = np.random.default_rng(0)
+    for n in (1, 2, 3, 10, 11, 1000):
+        for zero_share in (0.0, 0.3, 0.5, 0.7, 1.0):
+            d = np.abs(rng.normal(size=n))
+            d[rng.random(n) < zero_share] = 0.0
+            assert S._median_nonnegative(d) == np.median(d)
