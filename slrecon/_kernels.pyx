@@ -366,45 +366,34 @@ def reconstruct_dilation(const double[:, ::1] marker, const double[:, ::1] mask)
     return out
 
 
-cdef struct _Entry:
-    double value
-    int64_t age
-    Py_ssize_t index
+cdef inline bint _before(const double* val, const int64_t* age, Py_ssize_t a, Py_ssize_t b) noexcept nogil:
+    return val[a] < val[b] or (val[a] == val[b] and age[a] < age[b])
 
 
-cdef inline bint _before(_Entry a, _Entry b) nogil:
-    return a.value < b.value or (a.value == b.value and a.age < b.age)
-
-
-cdef void _push(_Entry* heap, Py_ssize_t* n, _Entry e) nogil:
-    cdef Py_ssize_t k = n[0], parent
-    n[0] += 1
-    while k > 0:
-        parent = (k - 1) // 2
-        if not _before(e, heap[parent]):
-            break
-        heap[k] = heap[parent]
-        k = parent
-    heap[k] = e
-
-
-cdef _Entry _pop(_Entry* heap, Py_ssize_t* n) nogil:
-    cdef _Entry top = heap[0], last
-    cdef Py_ssize_t k = 0, child
-    n[0] -= 1
-    last = heap[n[0]]
+cdef void _sift_down(Py_ssize_t* heap, Py_ssize_t n, Py_ssize_t k, const double* val, const int64_t* age) noexcept nogil:
+    cdef Py_ssize_t item = heap[k], child
     while True:
         child = 2 * k + 1
-        if child >= n[0]:
+        if child >= n:
             break
-        if child + 1 < n[0] and _before(heap[child + 1], heap[child]):
+        if child + 1 < n and _before(val, age, heap[child + 1], heap[child]):
             child += 1
-        if not _before(heap[child], last):
+        if not _before(val, age, heap[child], item):
             break
         heap[k] = heap[child]
         k = child
-    heap[k] = last
-    return top
+    heap[k] = item
+
+
+cdef void _sift_up(Py_ssize_t* heap, Py_ssize_t k, const double* val, const int64_t* age) noexcept nogil:
+    cdef Py_ssize_t item = heap[k], parent
+    while k > 0:
+        parent = (k - 1) // 2
+        if not _before(val, age, item, heap[parent]):
+            break
+        heap[k] = heap[parent]
+        k = parent
+    heap[k] = item
 
 
 def watershed_4(const double[:, ::1] height, const int32_t[:, ::1] markers, const char[:, ::1] mask):
@@ -415,40 +404,92 @@ def watershed_4(const double[:, ::1] height, const int32_t[:, ::1] markers, cons
     height : (H, W) float64; markers : (H, W) int32, 0 unlabelled (labelled pixels in the mask are
     the seeds, pushed in raster order; those outside it are dropped, as skimage does); mask : (H, W)
     int8 (0/1). Returns (H, W) int32.
+
+    The queue is exact but bucketed: entries wait unsorted in buckets of equal height ranges and
+    enter a binary heap when the flood reaches their bucket (an entry at or below the current
+    bucket enters the heap at once), so the heap stays small; pops come in (height, age) order.
     """
-    cdef Py_ssize_t H = height.shape[0], W = height.shape[1], n = 0, p, q, i, j, d
+    cdef Py_ssize_t H = height.shape[0], W = height.shape[1], i, j, d, p, q, e, n_entries = 0, hn = 0, top, b
     cdef Py_ssize_t di[4]
     cdef Py_ssize_t dj[4]
     di[:] = [0, -1, 1, 0]
     dj[:] = [-1, 0, 0, 1]
     out = np.array(markers, dtype=np.int32, copy=True)
     cdef int32_t[:, ::1] lab = out
-    cdef int64_t age = 0
-    cdef _Entry e, top
-    heap_store = np.empty(max(H * W, 1) * sizeof(_Entry), dtype=np.uint8)
-    cdef unsigned char[::1] store = heap_store
-    cdef _Entry* heap = <_Entry*> &store[0]
+    cdef double vmin = INFINITY, vmax = -INFINITY, scale, v
     for j in range(H):
         for i in range(W):
             if lab[j, i] != 0 and not mask[j, i]:
                 lab[j, i] = 0
+            if mask[j, i]:
+                n_entries += 1
+                v = height[j, i]
+                if v < vmin:
+                    vmin = v
+                if v > vmax:
+                    vmax = v
+    if n_entries == 0:
+        return out
+    cdef Py_ssize_t nb = max(n_entries // 2, 1)  # ~2 entries a bucket: fastest on a heart frame (5 ms; 8: 6, 32: 7)
+    scale = nb / (vmax - vmin) if vmax > vmin else 0.0
+    val_arr = np.empty(n_entries)
+    age_arr = np.empty(n_entries, dtype=np.int64)
+    idx_arr = np.empty(n_entries, dtype=np.intp)
+    nxt_arr = np.empty(n_entries, dtype=np.intp)
+    heap_arr = np.empty(n_entries, dtype=np.intp)
+    head_arr = np.full(nb, -1, dtype=np.intp)
+    cdef double[::1] val = val_arr
+    cdef int64_t[::1] age = age_arr
+    cdef Py_ssize_t[::1] idx = idx_arr, nxt = nxt_arr, heap = heap_arr, head = head_arr
+    cdef int64_t clock = 0
+    cdef Py_ssize_t cur = -1
+    e = 0  # the pool: every mask pixel enters at most once (the seeds first, age 0, raster order)
     for j in range(H):
         for i in range(W):
             if lab[j, i] != 0:
-                e.value, e.age, e.index = height[j, i], 0, j * W + i
-                _push(heap, &n, e)
-    while n > 0:
-        top = _pop(heap, &n)
-        j, i = top.index // W, top.index % W
+                val[e], age[e], idx[e] = height[j, i], 0, j * W + i
+                b = min(max(<Py_ssize_t>((val[e] - vmin) * scale), 0), nb - 1)
+                nxt[e] = head[b]
+                head[b] = e
+                e += 1
+    while True:
+        if hn == 0:  # the next non-empty bucket becomes the heap
+            cur += 1
+            while cur < nb and head[cur] < 0:
+                cur += 1
+            if cur >= nb:
+                break
+            p = head[cur]
+            head[cur] = -1
+            while p >= 0:
+                heap[hn] = p
+                hn += 1
+                p = nxt[p]
+            for q in range(hn // 2 - 1, -1, -1):
+                _sift_down(&heap[0], hn, q, &val[0], &age[0])
+        top = heap[0]
+        hn -= 1
+        if hn > 0:
+            heap[0] = heap[hn]
+            _sift_down(&heap[0], hn, 0, &val[0], &age[0])
+        j, i = idx[top] // W, idx[top] % W
         for d in range(4):
             q = j + dj[d]
             p = i + di[d]
             if q < 0 or q >= H or p < 0 or p >= W or lab[q, p] != 0 or not mask[q, p]:
                 continue
-            age += 1
+            clock += 1
             lab[q, p] = lab[j, i]
-            e.value, e.age, e.index = height[q, p], age, q * W + p
-            _push(heap, &n, e)
+            val[e], age[e], idx[e] = height[q, p], clock, q * W + p
+            b = min(max(<Py_ssize_t>((val[e] - vmin) * scale), 0), nb - 1)
+            if b <= cur:
+                heap[hn] = e
+                hn += 1
+                _sift_up(&heap[0], hn - 1, &val[0], &age[0])
+            else:
+                nxt[e] = head[b]
+                head[b] = e
+            e += 1
     return out
 
 
