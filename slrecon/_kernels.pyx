@@ -26,7 +26,7 @@ def halo_pair_sums(const int32_t[:, ::1] labels, const double[:, ::1] uv, const 
     """
     cdef Py_ssize_t H = labels.shape[0], W = labels.shape[1], N = uv.shape[0], B = knots.shape[0] - 1
     cdef double R = knots[B], k0 = knots[0], step = knots[1] - knots[0], d, x, t, dx, dy
-    cdef Py_ssize_t i, j, k, b, c, owner, q, n_px = 0, cell, gx, gy, cx, cy, slot, n_touched, e
+    cdef Py_ssize_t i, j, k, b, c, owner, q, n_px = 0, cell, gx, gy, cx, cy, e
     if N == 0 or not R > 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, B))
     # labelled pixels grouped by owner (counting sort; raster order within each owner)
@@ -68,16 +68,18 @@ def halo_pair_sums(const int32_t[:, ::1] labels, const double[:, ::1] uv, const 
         if spot_cell[k] >= 0:
             cell_spots[cell_fill[spot_cell[k]]] = k
             cell_fill[spot_cell[k]] += 1
-    cdef double[:, ::1] left = np.zeros((N, B + 1))   # per touched spot slot: sum of (1 - t) at knot b
-    cdef double[:, ::1] right = np.zeros((N, B + 1))  # ... and of t at knot b + 1
-    cdef Py_ssize_t[::1] slot_of = np.full(N, -1, dtype=np.intp)
-    cdef Py_ssize_t[::1] touched = np.empty(N, dtype=np.intp)
+    cdef double[::1] acc_l = np.zeros(B + 1)  # sum of (1 - t) at knot b, for one (segment, spot) pair
+    cdef double[::1] acc_r = np.zeros(B + 1)  # ... and of t at knot b + 1
     cdef Py_ssize_t[::1] cand = np.empty(N, dtype=np.intp)
-    cdef Py_ssize_t q0, q1, n_cand, imin, imax, jmin, jmax
-    cdef double[:, ::1] sums_view
-    out_j, out_k, out_s = [], [], []
+    cdef Py_ssize_t q0, q1, n_cand, imin, imax, jmin, jmax, n_out = 0, capacity = 16 * N
+    cdef double u, v
+    cdef bint hit
+    out_j_arr = np.empty(capacity, dtype=np.int64)
+    out_k_arr = np.empty(capacity, dtype=np.int64)
+    out_s_arr = np.empty((capacity, B))
+    cdef int64_t[::1] oj = out_j_arr, ok_ = out_k_arr
+    cdef double[:, ::1] os_ = out_s_arr
     for owner in range(N):
-        n_touched = 0
         q0, q1 = start[owner], start[owner + 1]
         if q0 == q1:
             continue
@@ -99,11 +101,15 @@ def halo_pair_sums(const int32_t[:, ::1] labels, const double[:, ::1] uv, const 
                     if dx * dx + dy * dy < R * R:
                         cand[n_cand] = k
                         n_cand += 1
-        for q in range(q0, q1):
-            i, j = px_i[q], px_j[q]
-            for e in range(n_cand):
-                k = cand[e]
-                dx, dy = i - uv[k, 0], j - uv[k, 1]
+        for e in range(n_cand):  # each candidate against the segment's pixels, in raster order
+            k = cand[e]
+            u, v = uv[k, 0], uv[k, 1]
+            for c in range(B + 1):
+                acc_l[c] = 0.0
+                acc_r[c] = 0.0
+            hit = 0
+            for q in range(q0, q1):
+                dx, dy = px_i[q] - u, px_j[q] - v
                 d = sqrt(dx * dx + dy * dy)
                 if not d < R:
                     continue
@@ -114,31 +120,22 @@ def halo_pair_sums(const int32_t[:, ::1] labels, const double[:, ::1] uv, const 
                     x = B
                 b = min(<Py_ssize_t>x, B - 1)
                 t = x - b
-                slot = slot_of[k]
-                if slot < 0:
-                    slot = n_touched
-                    slot_of[k] = slot
-                    touched[slot] = k
-                    n_touched += 1
-                left[slot, b] += 1.0 - t
-                right[slot, b + 1] += t
-        if n_touched == 0:
-            continue
-        sums = np.empty((n_touched, B))
-        sums_view = sums
-        for slot in range(n_touched):
+                acc_l[b] += 1.0 - t
+                acc_r[b + 1] += t
+                hit = 1
+            if not hit:
+                continue
+            if n_out == capacity:
+                capacity *= 2
+                out_j_arr = np.resize(out_j_arr, capacity)
+                out_k_arr = np.resize(out_k_arr, capacity)
+                out_s_arr = np.resize(out_s_arr, (capacity, B))
+                oj, ok_, os_ = out_j_arr, out_k_arr, out_s_arr
+            oj[n_out], ok_[n_out] = owner, k
             for c in range(B):
-                sums_view[slot, c] = left[slot, c] + right[slot, c]
-            for c in range(B + 1):
-                left[slot, c] = 0.0
-                right[slot, c] = 0.0
-            slot_of[touched[slot]] = -1
-        out_j.append(np.full(n_touched, owner, dtype=np.int64))
-        out_k.append(np.asarray(touched[:n_touched]).astype(np.int64))
-        out_s.append(sums)
-    if not out_j:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, B))
-    pj, pk, ps = np.concatenate(out_j), np.concatenate(out_k), np.concatenate(out_s)
+                os_[n_out, c] = acc_l[c] + acc_r[c]
+            n_out += 1
+    pj, pk, ps = out_j_arr[:n_out], out_k_arr[:n_out], out_s_arr[:n_out]
     order = np.lexsort((pj, pk))
     return pj[order], pk[order], ps[order]
 
