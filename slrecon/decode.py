@@ -33,11 +33,12 @@ Per spot (after segmentation):
 Noise level for the segmentation: slrecon.segment estimates the pixel noise from neighbouring-pixel
 differences, which sees white noise only; a demosaiced Bayer image has spatially correlated noise
 (and integer DN are quantised), so that estimate is ~3.5x too low for the smoothed intensity and
-noise maxima pass the H-maxima test. ``decode_image`` measures the noise of the smoothed
-intensity directly (1.4826 x the median absolute deviation of the smoothed channel sum over the
-image; the spots are a minority of the pixels) and sets the segmentation's ``noise_k`` so that its
-H-maxima height is >= 4 sigma of that real noise (a maximum must then rise 1.5 h = 6 sigma above
-the background); never below segment's default 5 (x its own estimate).
+noise maxima pass the H-maxima test. ``decode_image`` has the segmentation also measure the noise
+of the smoothed intensity directly (``real_noise_k``: 1.4826 x the median absolute deviation of
+the smoothed channel sum over the image; the spots are a minority of the pixels) and raise its
+``noise_k`` so that the H-maxima height is >= ``REAL_NOISE_K`` = 4 sigma of that real noise (a
+maximum must then rise 1.5 h = 6 sigma above the background); never below segment's default 5 (x
+its own estimate). A ``noise_k`` given in ``segment_options`` is used as it is.
 
 Spots smaller than ``min_area_fraction`` x the median spot area (and than ``min_area_px``) are
 dropped before identification: they are hot pixels or noise (a real spot covers ~250 px here).
@@ -70,6 +71,8 @@ __all__ = ["DecodeResult", "decode_image", "decode_frame", "write_outputs", "plo
 
 #: relative error of the modelled halo light (module docstring: colour_sigma)
 HALO_MODEL_ERROR = 0.8
+#: the H-maxima height must be >= this many sigma of the real (correlated) noise (module docstring)
+REAL_NOISE_K = 4.0
 
 #: command-line method names -> slrecon.segment methods ("fast" is the watershed)
 METHOD_ALIASES = {"ncut": "ncut", "fast": "watershed", "watershed": "watershed", "ncut_components": "ncut_components"}
@@ -135,22 +138,6 @@ def _halo_info(halo_fraction) -> dict:
             "halo_fraction_p90": float(np.quantile(halo_fraction, 0.9))}
 
 
-def _effective_noise_k(intensity: np.ndarray, noise_k: float = 5.0, real_k: float = 4.0) -> float:
-    """``noise_k`` corrected for correlated noise (module docstring); intensity : (H, W) channel sum."""
-    from slrecon.preprocess import _blur, _medians
-    from slrecon.segment import _noise_sigma, _smoothing_gain
-
-    s = np.maximum(intensity, 0.0)
-    step = max(1, int(np.sqrt(s.size / 65536)))
-    white = _noise_sigma(s, step) * _smoothing_gain(1.0, 7)
-    sm = _blur(s, 1.0, 7)[::step, ::step]
-    sm = sm.ravel()
-    real = 1.4826 * float(_medians(np.abs(sm - _medians(sm))))
-    if not (white > 0 and np.isfinite(real)):
-        return noise_k
-    return max(noise_k, real_k * real / white)
-
-
 def decode_image(image: np.ndarray, reference: ReferencePattern, *, channel_scale=None, method: str = "ncut",
                  filters: FilterCurves | None = None, identify_options: IdentifyOptions | None = None,
                  specular: bool = True, min_area_px: int = 12, min_area_fraction: float = 0.1,
@@ -200,7 +187,7 @@ def decode_image(image: np.ndarray, reference: ReferencePattern, *, channel_scal
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         options = dict(segment_options or {})
-        options.setdefault("noise_k", _effective_noise_k(s))
+        options.setdefault("real_noise_k", None if "noise_k" in options else REAL_NOISE_K)
         seg = segment(img, method=seg_method, intensity=s, **options)
     seg_warnings = [str(w.message) for w in caught]
     t2 = time.perf_counter()
@@ -241,7 +228,7 @@ def decode_image(image: np.ndarray, reference: ReferencePattern, *, channel_scal
                         identification=ident, labels=labels, reference=reference, method=method,
                         channels=tuple(f"c{i}" for i in range(C)), timings_s=timings, dropped_small=dropped,
                         info={"segment_method": seg_method, "segment_warnings": seg_warnings,
-                              "segment_noise_k": float(options["noise_k"]),
+                              "segment_noise_k": float(seg.noise_k),
                               "n_maxima": int(seg.n_maxima), **_halo_info(halo_fraction)},
                         image=img, channel_scale=scale, halo_fraction=halo_fraction)
 

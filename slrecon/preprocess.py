@@ -259,7 +259,7 @@ def remove_specular(image: np.ndarray, *, threshold: float | None = None, dilati
     else:
         mask = seeds
     if not mask.any():
-        return (finite.copy() if copy or finite is image else finite), mask
+        return (finite.copy() if copy and finite is image else finite), mask
     if mask.all():
         warnings.warn("remove_specular: the whole image is a highlight; nothing to interpolate from, "
                       "returned unchanged", RuntimeWarning, stacklevel=2)

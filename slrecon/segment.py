@@ -107,6 +107,7 @@ class Segmentation:
     intensity: np.ndarray = field(default_factory=lambda: np.zeros(0))
     maxima_px: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     method: str = ""
+    noise_k: float = float("nan")
 
     @property
     def n_spots(self) -> int:
@@ -123,7 +124,7 @@ class Foreground:
     maxima_rc : (K, 2) float64 plateau centroids (crop); basins : (h, w) int32 watershed labels;
     mask : (h, w) bool; level : (K,) mask threshold of each marker's spot; centroid_level : (K,) the
     level above which a spot's pixels weigh in its centroid; background, h, floor : scalars of s
-    (image units).
+    (image units); noise_k : the noise multiple h was held to (raised by ``real_noise_k``).
     """
 
     crop: tuple[int, int, int, int]
@@ -140,6 +141,7 @@ class Foreground:
     background: float
     h: float
     floor: float
+    noise_k: float = float("nan")
 
     @property
     def n_maxima(self) -> int:
@@ -197,7 +199,7 @@ def _smoothing_gain(sigma: float, ksize: int) -> float:
 
 def find_foreground(image: np.ndarray, *, smooth_sigma: float = 1.0, ksize: int = 7, h_rel: float = 0.002,
                     noise_k: float = 5.0, mask_fraction: float = 0.2, where: str = "segment",
-                    intensity: np.ndarray | None = None) -> Foreground | None:
+                    intensity: np.ndarray | None = None, real_noise_k: float | None = None) -> Foreground | None:
     """The foreground stage of the module docstring (steps 1-5). Returns None (with a
     SegmentationWarning) when the image has no maxima: all dark, constant, or noise only.
 
@@ -206,6 +208,11 @@ def find_foreground(image: np.ndarray, *, smooth_sigma: float = 1.0, ksize: int 
     noise_k : minimum height in units of the noise sigma_n. mask_fraction : spot mask level as a
     fraction of each spot's height above the background, 0..1. intensity : (H, W) float64
     ``slrecon.preprocess.channel_sum(image)`` when the caller has it (not recomputed; a copy is clipped).
+    real_noise_k : also make h >= this many sigma of the smoothed intensity's own noise, for
+    spatially correlated noise (a demosaiced image) that the neighbour differences miss: noise_k is
+    raised to real_noise_k x sigma_real / sigma_clipped, sigma_real = 1.4826 MAD of the smoothed
+    clipped intensity over the subsample, sigma_clipped the white-noise estimate of the clipped
+    intensity (slrecon.decode's module docstring). None: off.
     """
     image = check_image(image)
     if not 0 <= mask_fraction < 1:
@@ -221,10 +228,17 @@ def find_foreground(image: np.ndarray, *, smooth_sigma: float = 1.0, ksize: int 
         img = _finite(img, where=where)
         s_full = channel_sum(img)
     step = max(1, int(np.sqrt(s_full.size / 65536)))  # a ~64k-pixel subsample is plenty for medians
-    noise = _noise_sigma(s_full, step) * _smoothing_gain(smooth_sigma, ksize)  # before clipping at 0
+    gain = _smoothing_gain(smooth_sigma, ksize)
+    noise = _noise_sigma(s_full, step) * gain  # before clipping at 0
     np.maximum(s_full, 0.0, out=s_full)
     s_sm = _blur(s_full, smooth_sigma, ksize) if smooth_sigma > 0 else s_full.copy()
-    background = float(_medians(s_sm[::step, ::step].ravel()))
+    sub = s_sm[::step, ::step].ravel()
+    background = float(_medians(sub))
+    if real_noise_k is not None:
+        real = 1.4826 * float(_medians(np.abs(sub - background)))
+        white = _noise_sigma(s_full, step) * gain
+        if white > 0 and np.isfinite(real):
+            noise_k = max(noise_k, real_noise_k * real / white)
     top = float(s_sm.max())
     precision = 1e-6 * abs(top)  # ~16 float32 ulps: smoothing rounding is not a maximum
     h = max(h_rel * (top - background), noise_k * noise, precision)
@@ -279,7 +293,7 @@ def find_foreground(image: np.ndarray, *, smooth_sigma: float = 1.0, ksize: int 
     return Foreground(crop=(int(r0), int(r1), int(c0), int(c1)), image=img[r0:r1, c0:c1], s=s_full[r0:r1, c0:c1],
                       s_smooth=s_c, markers=markers, marker_rc=marker_rc, maxima_rc=maxima_rc, basins=basins,
                       mask=mask, level=level[1:], centroid_level=centroid_level, background=background, h=h,
-                      floor=floor)
+                      floor=floor, noise_k=float(noise_k))
 
 
 def _empty(image: np.ndarray, method: str, n_maxima: int = 0) -> Segmentation:
@@ -321,7 +335,7 @@ def _finalise(fg: Foreground, labels_crop: np.ndarray, full_shape: tuple[int, in
               f"{_MAX_SPOT_PX} px (largest {int(area.max())} px): saturation or a bright background, not SL spots?")
     return Segmentation(labels=labels, centroids_px=np.stack([u, v], axis=1), area_px=area,
                         colour=colour_vectors(colour_sum), n_maxima=k, intensity=intensity, maxima_px=maxima_px,
-                        method=method)
+                        method=method, noise_k=fg.noise_k)
 
 
 # --- the normalized cut ---------------------------------------------------------------------------
@@ -581,17 +595,19 @@ _COMMON_DOC = """
     smooth_sigma, ksize : the paper's Gaussian pre-filter (sigma 1 px, 7 x 7), for the intensity
         and, in the normalized cut, the colour vectors. h_rel, noise_k, mask_fraction : the
         foreground stage (module docstring). intensity : (H, W) float64 channel sum of the image
-        (``slrecon.preprocess.channel_sum``) when the caller has it: not recomputed.
+        (``slrecon.preprocess.channel_sum``) when the caller has it: not recomputed. real_noise_k :
+        h also >= that many sigma of correlated noise (``find_foreground``; None: off).
     Returns a Segmentation; an empty one (with a SegmentationWarning) when there are no maxima.
     Raises ValueError for a non-float or non-(H, W, C) image.
 """
 
 
 def segment_watershed(image: np.ndarray, *, smooth_sigma: float = 1.0, ksize: int = 7, h_rel: float = 0.002,
-                      noise_k: float = 5.0, mask_fraction: float = 0.2,
-                      intensity: np.ndarray | None = None) -> Segmentation:
+                      noise_k: float = 5.0, mask_fraction: float = 0.2, intensity: np.ndarray | None = None,
+                      real_noise_k: float | None = None) -> Segmentation:
     fg = find_foreground(image, smooth_sigma=smooth_sigma, ksize=ksize, h_rel=h_rel, noise_k=noise_k,
-                         mask_fraction=mask_fraction, where="watershed", intensity=intensity)
+                         mask_fraction=mask_fraction, where="watershed", intensity=intensity,
+                         real_noise_k=real_noise_k)
     if fg is None:
         return _empty(image, "watershed")
     return _finalise(fg, fg.basins, image.shape[:2], "watershed")
@@ -606,9 +622,9 @@ segment_watershed.__doc__ = """Fast mode: marker-controlled watershed of the smo
 
 
 def _segment_ncut(image, *, per_component, method, smooth_sigma, ksize, h_rel, noise_k, mask_fraction, r, eps1,
-                  eps2, intensity) -> Segmentation:
+                  eps2, intensity, real_noise_k) -> Segmentation:
     fg = find_foreground(image, smooth_sigma=smooth_sigma, ksize=ksize, h_rel=h_rel, noise_k=noise_k,
-                         mask_fraction=mask_fraction, where=method, intensity=intensity)
+                         mask_fraction=mask_fraction, where=method, intensity=intensity, real_noise_k=real_noise_k)
     if fg is None:
         return _empty(image, method)
     if not (r > 0 and eps1 > 0 and eps2 > 0):
@@ -628,10 +644,11 @@ def _segment_ncut(image, *, per_component, method, smooth_sigma, ksize, h_rel, n
 
 def segment_ncut(image: np.ndarray, *, smooth_sigma: float = 1.0, ksize: int = 7, h_rel: float = 0.002,
                  noise_k: float = 5.0, mask_fraction: float = 0.2, r: float = 3.0, eps1: float = 0.2,
-                 eps2: float = 5.0, intensity: np.ndarray | None = None) -> Segmentation:
+                 eps2: float = 5.0, intensity: np.ndarray | None = None,
+                 real_noise_k: float | None = None) -> Segmentation:
     return _segment_ncut(image, per_component=False, method="ncut", smooth_sigma=smooth_sigma, ksize=ksize,
                          h_rel=h_rel, noise_k=noise_k, mask_fraction=mask_fraction, r=r, eps1=eps1, eps2=eps2,
-                         intensity=intensity)
+                         intensity=intensity, real_noise_k=real_noise_k)
 
 
 segment_ncut.__doc__ = """The paper's normalized-cut spot segmentation (Section 2.4, steps 1-5).
@@ -657,10 +674,11 @@ segment_ncut.__doc__ = """The paper's normalized-cut spot segmentation (Section 
 
 def segment_ncut_components(image: np.ndarray, *, smooth_sigma: float = 1.0, ksize: int = 7, h_rel: float = 0.002,
                             noise_k: float = 5.0, mask_fraction: float = 0.2, r: float = 3.0, eps1: float = 0.2,
-                            eps2: float = 5.0, intensity: np.ndarray | None = None) -> Segmentation:
+                            eps2: float = 5.0, intensity: np.ndarray | None = None,
+                            real_noise_k: float | None = None) -> Segmentation:
     return _segment_ncut(image, per_component=True, method="ncut_components", smooth_sigma=smooth_sigma,
                          ksize=ksize, h_rel=h_rel, noise_k=noise_k, mask_fraction=mask_fraction, r=r, eps1=eps1,
-                         eps2=eps2, intensity=intensity)
+                         eps2=eps2, intensity=intensity, real_noise_k=real_noise_k)
 
 
 segment_ncut_components.__doc__ = """The normalized cut of ``segment_ncut`` on each connected component separately.
