@@ -283,6 +283,25 @@ def polyline_distance(const double[:, ::1] uv, const double[:, :, ::1] lines, co
     return dist, seg, param
 
 
+def h_maxima_mask(const double[:, :] s, double h, double floor):
+    """skimage.morphology.h_maxima(max(s, floor), h), 8-connected, as a bool (H, W) array: the
+    reconstruction by dilation of max(s' - h - r, floor) under s' = max(s, floor), r = 2 eps |s'|
+    (skimage's rounding margin), and the pixels where s' - reconstruction >= h."""
+    cdef Py_ssize_t H = s.shape[0], W = s.shape[1], i, j
+    cdef double v, eps = 2 * np.finfo(np.float64).resolution
+    top = np.empty((H, W))
+    marker = np.empty((H, W))
+    cdef double[:, ::1] t = top, m = marker
+    for j in range(H):
+        for i in range(W):
+            v = s[j, i] if s[j, i] > floor else floor
+            t[j, i] = v
+            v = v - h - eps * (v if v >= 0 else -v)
+            m[j, i] = v if v > floor else floor
+    rec = reconstruct_dilation(marker, top)
+    return (top - rec) >= h
+
+
 def reconstruct_dilation(const double[:, ::1] marker, const double[:, ::1] mask):
     """Morphological reconstruction by dilation of ``marker`` under ``mask`` (marker <= mask),
     8-connected: the limit of J <- min(dilate_3x3(J), mask). Vincent's hybrid algorithm (a raster
@@ -609,11 +628,12 @@ def gap_design(const int64_t[::1] gap, const int64_t[::1] spot, const int64_t[::
     return out
 
 
-def segment_measures(const int32_t[:, ::1] labels, const double[:, ::1] s, const double[::1] level,
-                     const float[:, :, ::1] image, Py_ssize_t k):
+def segment_measures(const int32_t[:, ::1] labels, const double[:, :] s, const double[::1] level,
+                     const float[:, :, :] image, Py_ssize_t k):
     """Per label 1..k, in one raster pass: pixel count, intensity sum (of ``s``), centroid sums with
     weights w = max(s - level[label - 1], 0) (sum w, sum w x column, sum w x row), the unweighted
-    column and row sums (for a plain mean), and the channel sums of ``image`` (H, W, C).
+    column and row sums (for a plain mean), and the channel sums of ``image`` (H, W, C). ``s`` and
+    ``image`` may be strided views (crops): they are not copied.
     Returns (count (k,), intensity (k,), weighted (k, 3), plain (k, 2), channels (k, C)), float64."""
     cdef Py_ssize_t H = labels.shape[0], W = labels.shape[1], C = image.shape[2], i, j, c, m
     cdef double w

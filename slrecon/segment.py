@@ -60,7 +60,7 @@ import scipy.sparse as sp
 from scipy import ndimage as ndi
 from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import splu
-from slrecon._kernels import reconstruct_dilation, regions_rising_to, segment_measures, watershed_4
+from slrecon._kernels import h_maxima_mask, regions_rising_to, segment_measures, watershed_4
 from slrecon.preprocess import _blur, _finite, _medians, channel_sum, check_image, colour_vectors
 
 __all__ = ["Segmentation", "SegmentationWarning", "SEGMENT_METHODS", "segment", "segment_ncut",
@@ -154,13 +154,9 @@ def _warn(message: str) -> None:
 
 def _h_maxima(s: np.ndarray, h: float, floor: float) -> np.ndarray:
     """skimage.morphology.h_maxima(max(s, floor), h) (8-connected): reconstruction by dilation of
-    (s - h) under s (compiled: slrecon._kernels.reconstruct_dilation), started from
-    max(s - h, floor), which gives the same reconstruction wherever a maximum exists.
-    """
-    s = np.maximum(s, floor)
-    resolution = 2 * np.finfo(np.float64).resolution * np.abs(s)  # as skimage: rounding margin
-    rec = reconstruct_dilation(np.maximum(s - h - resolution, floor), s)
-    return (s - rec) >= h
+    (s - h) under s (compiled: slrecon._kernels.h_maxima_mask), started from max(s - h, floor),
+    which gives the same reconstruction wherever a maximum exists."""
+    return h_maxima_mask(s, float(h), float(floor))
 
 
 def _noise_sigma(s: np.ndarray, step: int) -> float:
@@ -313,8 +309,8 @@ def _finalise(fg: Foreground, labels_crop: np.ndarray, full_shape: tuple[int, in
     # background pedestal do not pull it off the beam's centre. A cluster with no pixel above its
     # level (on another spot's flank) takes the plain mean. (Compiled: one pass over the crop.)
     count, intensity, weighted, plain, colour_sum = segment_measures(
-        np.ascontiguousarray(labels_crop, dtype=np.int32), np.ascontiguousarray(fg.s, dtype=np.float64),
-        np.ascontiguousarray(fg.centroid_level, dtype=np.float64), np.ascontiguousarray(fg.image, np.float32), k)
+        np.ascontiguousarray(labels_crop, dtype=np.int32), fg.s, np.ascontiguousarray(fg.centroid_level, np.float64),
+        fg.image, k)
     present = count > 0  # marker order kept, empty clusters dropped
     n = int(present.sum())
     new_id = np.zeros(k + 1, dtype=np.int32)
