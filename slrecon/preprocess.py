@@ -338,18 +338,29 @@ def _medians(a: np.ndarray) -> np.ndarray:
 
 def _robust_lstsq(D: np.ndarray, y: np.ndarray, passes: int = 2) -> np.ndarray:
     """Least squares D_c x_c = y_c for each c, refitted without the rows whose residual exceeds
-    3 x 1.4826 MAD. D : (C, G, B), y : (C, G). Returns x : (C, B)."""
+    3 x 1.4826 MAD. D : (C, G, B), y : (C, G). Returns x : (C, B).
+
+    The normal equations of all rows are formed once; a refit subtracts the rejected rows' part
+    (a few per cent of the rows) instead of re-forming them."""
     C, G, B = D.shape
-    w = np.ones((C, G))
-    x = np.zeros((C, B))
+    Dt = D.transpose(0, 2, 1)
+    A_all = np.matmul(Dt, D)                 # (C, B, B)
+    r_all = np.matmul(Dt, y[:, :, None])     # (C, B, 1)
+    A, r = A_all, r_all
     eye = np.eye(B)
+    x = np.zeros((C, B))
     for k in range(passes):
-        Dw = D * w[:, :, None] if k else D  # all weights 1 on the first pass
-        A = np.matmul(Dw.transpose(0, 2, 1), D)
-        A += eye * np.maximum(1e-12 * np.trace(A, axis1=1, axis2=2) / B, 1e-300)[:, None, None]
-        x = np.linalg.solve(A, np.matmul(Dw.transpose(0, 2, 1), y[:, :, None]))[:, :, 0]
+        A_reg = A + eye * np.maximum(1e-12 * np.trace(A, axis1=1, axis2=2) / B, 1e-300)[:, None, None]
+        x = np.linalg.solve(A_reg, r)[:, :, 0]
+        if k == passes - 1:
+            break
         res = np.abs(y - np.matmul(D, x[:, :, None])[:, :, 0])
-        w = (res <= 3.0 * 1.4826 * _medians(res)[:, None] + 1e-300).astype(np.float64)
+        out = res > 3.0 * 1.4826 * _medians(res)[:, None] + 1e-300  # (C, G) rejected rows
+        A, r = A_all.copy(), r_all.copy()
+        for c in range(C):
+            Dc = D[c][out[c]]
+            A[c] -= Dc.T @ Dc
+            r[c, :, 0] -= Dc.T @ y[c][out[c]]
     return x
 
 
