@@ -315,9 +315,18 @@ def reconstruct_dilation(const double[:, ::1] marker, const double[:, ::1] mask)
         return out
     cdef Py_ssize_t[::1] queue = np.empty(H * W + 1, dtype=np.intp)
     cdef char[:, ::1] queued = np.zeros((H, W), dtype=np.int8)
+    # a pixel whose mask is at the marker's minimum can neither rise nor raise a neighbour: skipped
+    # (the floor-clamped background of an SL image, most of its pixels)
+    cdef double lowest = INFINITY
+    for j in range(H):
+        for i in range(W):
+            if J[j, i] < lowest:
+                lowest = J[j, i]
     # forward scan: the already-visited neighbours are the row above and the pixel to the left
     for j in range(H):
         for i in range(W):
+            if mask[j, i] <= lowest:
+                continue
             v = J[j, i]
             for dj in range(-1, 1):
                 nj = j + dj
@@ -333,6 +342,8 @@ def reconstruct_dilation(const double[:, ::1] marker, const double[:, ::1] mask)
     # backward scan, queueing the pixels that can still raise a neighbour
     for j in range(H - 1, -1, -1):
         for i in range(W - 1, -1, -1):
+            if mask[j, i] <= lowest:
+                continue
             v = J[j, i]
             for dj in range(0, 2):
                 nj = j + dj
@@ -700,4 +711,49 @@ def regions_rising_to(const double[:, ::1] s, double floor, double level):
             if top >= level:
                 for q in range(tail):
                     keep[queue[q] // W, queue[q] % W] = 1
+    return out
+
+
+def spot_mask(const double[:, ::1] s, int32_t[:, ::1] basins, const double[::1] level, const int64_t[:, ::1] seeds):
+    """The spot mask: pixels of basin b (1..K) with s >= level[b - 1], kept only in the 8-connected
+    pieces of that mask that hold a seed pixel (seeds (K, 2) row, column). ``basins`` is zeroed in
+    place outside the mask. Returns the mask (H, W) bool."""
+    cdef Py_ssize_t H = s.shape[0], W = s.shape[1], K = level.shape[0], i, j, di, dj, ni, nj, head = 0, tail = 0
+    cdef Py_ssize_t m, p
+    cdef int32_t b
+    inside = np.zeros((H, W), dtype=np.int8)
+    cdef char[:, ::1] ins = inside
+    out = np.zeros((H, W), dtype=np.bool_)
+    cdef char[:, ::1] keep = out.view(np.int8)
+    for j in range(H):
+        for i in range(W):
+            b = basins[j, i]
+            if 0 < b <= K and s[j, i] >= level[b - 1]:
+                ins[j, i] = 1
+    cdef Py_ssize_t[::1] queue = np.empty(max(H * W, 1), dtype=np.intp)
+    for m in range(seeds.shape[0]):
+        j, i = seeds[m, 0], seeds[m, 1]
+        if 0 <= j < H and 0 <= i < W and ins[j, i] and not keep[j, i]:
+            keep[j, i] = 1
+            queue[tail] = j * W + i
+            tail += 1
+    while head < tail:
+        p = queue[head]
+        head += 1
+        j, i = p // W, p % W
+        for dj in range(-1, 2):
+            nj = j + dj
+            if nj < 0 or nj >= H:
+                continue
+            for di in range(-1, 2):
+                ni = i + di
+                if ni < 0 or ni >= W or keep[nj, ni] or not ins[nj, ni]:
+                    continue
+                keep[nj, ni] = 1
+                queue[tail] = nj * W + ni
+                tail += 1
+    for j in range(H):
+        for i in range(W):
+            if not keep[j, i]:
+                basins[j, i] = 0
     return out

@@ -60,7 +60,7 @@ import scipy.sparse as sp
 from scipy import ndimage as ndi
 from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import splu
-from slrecon._kernels import h_maxima_mask, regions_rising_to, segment_measures, watershed_4
+from slrecon._kernels import h_maxima_mask, regions_rising_to, segment_measures, spot_mask, watershed_4
 from slrecon.preprocess import _blur, _finite, _medians, channel_sum, check_image, colour_vectors
 
 __all__ = ["Segmentation", "SegmentationWarning", "SEGMENT_METHODS", "segment", "segment_ncut",
@@ -279,13 +279,8 @@ def find_foreground(image: np.ndarray, *, smooth_sigma: float = 1.0, ksize: int 
     peak = s_c[marker_rc[:, 0], marker_rc[:, 1]]  # a plateau's pixels are equal (to rounding)
     level = np.concatenate([[np.inf], background + mask_fraction * (peak - background)])
     centroid_level = background + max(CENTROID_FRACTION, mask_fraction) * (peak - background)
-    mask = (basins > 0) & (s_c >= level[basins])
-    pieces, _ = ndi.label(mask, structure=_CONN8)
-    keep = np.zeros(pieces.max() + 1, dtype=bool)
-    keep[pieces[marker_rc[:, 0], marker_rc[:, 1]]] = True
-    keep[0] = False
-    mask &= keep[pieces]
-    basins = np.where(mask, basins, 0).astype(np.int32)
+    # pixels above their basin's level, in 8-connected pieces that hold a marker (compiled)
+    mask = spot_mask(s_c, basins, np.ascontiguousarray(level[1:]), np.ascontiguousarray(marker_rc, dtype=np.int64))
     return Foreground(crop=(int(r0), int(r1), int(c0), int(c1)), image=img[r0:r1, c0:c1], s=s_full[r0:r1, c0:c1],
                       s_smooth=s_c, markers=markers, marker_rc=marker_rc, maxima_rc=maxima_rc, basins=basins,
                       mask=mask, level=level[1:], centroid_level=centroid_level, background=background, h=h,

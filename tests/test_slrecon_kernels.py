@@ -267,3 +267,29 @@ def test_regions_rising_to_and_segment_measures_match_scipy():
                                    [s[px].sum(), wgt.sum(), (wgt * ii[px]).sum(), (wgt * jj[px]).sum(),
                                     ii[px].sum(), jj[px].sum()], rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(channels[m], image[px].astype(np.float64).sum(axis=0), rtol=1e-12, atol=1e-12)
+
+
+def test_spot_mask_matches_scipy_pieces():
+    """Pixels above their basin's level, kept in the 8-connected pieces holding a seed, against
+    scipy's labelling of the same definition."""
+    from scipy import ndimage as ndi
+
+    from slrecon._kernels import spot_mask
+
+    rng = np.random.default_rng(10)
+    for _ in range(20):
+        h, w = rng.integers(2, 40, 2)
+        s = _smooth_random(rng, h, w)
+        K = int(rng.integers(1, 5))
+        basins = rng.integers(0, K + 1, (h, w)).astype(np.int32)
+        level = rng.uniform(s.min(), s.max(), K)
+        seeds = np.stack([rng.integers(0, h, K), rng.integers(0, w, K)], axis=1).astype(np.int64)
+        mask = (basins > 0) & (s >= np.concatenate([[np.inf], level])[basins])
+        pieces, _ = ndi.label(mask, structure=np.ones((3, 3)))
+        keep = np.zeros(pieces.max() + 1, dtype=bool)
+        keep[pieces[seeds[:, 0], seeds[:, 1]]] = True
+        keep[0] = False
+        want = mask & keep[pieces]
+        got_basins = basins.copy()
+        assert np.array_equal(spot_mask(s, got_basins, level, seeds), want)
+        assert np.array_equal(got_basins, np.where(want, basins, 0))
