@@ -37,6 +37,7 @@ A missing key, a wrong shape, duplicate fibre ids or a missing (null) or non-fin
 from __future__ import annotations
 
 import json
+import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -57,6 +58,10 @@ CALIBRATION_VERSION = 1
 #: scene's backdrop at 170 mm.
 DEFAULT_Z_RANGE_MM = (20.0, 400.0)
 EPIPOLAR_WINDOW = 3  # segments searched on each side of a spot's projection on a fibre's epipolar chord
+
+
+#: each calibration's epipolar polylines, per (depth range, samples, fibres): read-only arrays
+_POLYLINES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 class CalibrationError(ValueError):
@@ -250,16 +255,23 @@ class Calibration:
     def epipolar_polylines(self, *, z_range_mm=DEFAULT_Z_RANGE_MM, n_samples: int = 48,
                            fibres=None) -> tuple[np.ndarray, np.ndarray]:
         """Each fibre's epipolar curve: (polylines (F, S, 2) px, depths (S,) mm), S = n_samples, depths
-        uniform in 1/z over ``z_range_mm`` (nearest first). Vertices behind the camera are NaN."""
+        uniform in 1/z over ``z_range_mm`` (nearest first). Vertices behind the camera are NaN.
+        Computed once per calibration and arguments (cached; the arrays are read-only)."""
         z0, z1 = map(float, z_range_mm)
         if not 0 < z0 < z1:
             raise ValueError(f"epipolar_polylines: z_range_mm must be 0 < near < far, got {z_range_mm}")
         if n_samples < 2:
             raise ValueError(f"epipolar_polylines: n_samples must be >= 2, got {n_samples}")
-        z = 1.0 / np.linspace(1.0 / z0, 1.0 / z1, n_samples)
-        pts = self.ray_points_at_depth(z, fibres)
-        uv = self.project(pts.reshape(-1, 3)).reshape(pts.shape[0], pts.shape[1], 2)
-        return uv, z
+        key = (z0, z1, int(n_samples), None if fibres is None else tuple(np.asarray(fibres).ravel().tolist()))
+        cache = _POLYLINES.setdefault(self, {})
+        if key not in cache:  # a calibration is not modified after it is built: one projection per stream
+            z = 1.0 / np.linspace(1.0 / z0, 1.0 / z1, n_samples)
+            pts = self.ray_points_at_depth(z, fibres)
+            uv = self.project(pts.reshape(-1, 3)).reshape(pts.shape[0], pts.shape[1], 2)
+            uv.flags.writeable = False
+            z.flags.writeable = False
+            cache[key] = (uv, z)
+        return cache[key]
 
     def epipolar_distance(self, uv, *, fibres=None, z_range_mm=DEFAULT_Z_RANGE_MM, n_samples: int = 48,
                           return_depth: bool = False):

@@ -327,7 +327,12 @@ class _State:
         """(N, F) (theta / sigma)^2 for every spot and fibre (inf where not an epipolar candidate)."""
         if self.N == 0:
             return np.zeros((0, self.F))
-        theta = _angle(self.col[:, None, :], self.ref_col[None, :, :])
+        # unit vectors: |a - b|^2 = 2 - 2 a.b, |a + b|^2 = 2 + 2 a.b, so _angle's 2 atan2(|a - b|, |a + b|)
+        # from one matrix product (an error <= 1e-8 rad near 0 from the rounding of a.b: 1e-6 of the
+        # 0.01 rad colour floor); a black spot (zero vector) gets pi / 2, as from _angle
+        # (a fibre without a colour is never a candidate)
+        dot = np.clip(self.col @ self.ref_col.T, -1.0, 1.0)
+        theta = 2.0 * np.arctan2(np.sqrt(2.0 - 2.0 * dot), np.sqrt(2.0 + 2.0 * dot))
         cost = (theta / self.sigma[:, None]) ** 2
         return np.where(self.cand, cost, np.inf)
 
