@@ -571,25 +571,28 @@ def block_means_and_pairs(const float[:, :, ::1] image, const double[:, ::1] uv,
 
     image : (H, W, C) float32; uv : (N, 2) centres px; blocks are row-major, the last partial
     row/column dropped, a block's centre at ((i + 0.5) block - 0.5, (j + 0.5) block - 0.5).
-    Returns (means (G, C) float64, nearest (G,) distance px of each block centre to its nearest spot
+    Returns (means (C, G) float64 (channel-major), nearest (G,) distance px of each block centre to its nearest spot
     centre (inf outside every spot's window of ceil(reach / block) + 1 blocks), and every pair closer than ``reach_px`` as (block (E,),
     spot (E,), distance (E,)), spot by spot, each spot's blocks in raster order)."""
 
     cdef Py_ssize_t H = image.shape[0], W = image.shape[1], C = image.shape[2], N = uv.shape[0]
     cdef Py_ssize_t nv = H // block, nu = W // block, i, j, c, bi, bj, k, n_reach, e = 0, g
     cdef double centre = (block - 1) / 2.0, d, u, v, du, dv, inv = 1.0 / (block * block)
-    means = np.zeros((nv * nu, C))
+    means = np.zeros((C, nv * nu))  # channel-major: the fit selects blocks per channel
+    sums = np.zeros(C)
     cdef double[:, ::1] M = means
-    for j in range(nv * block):
-        bj = j // block
+    cdef double[::1] acc = sums
+    for bj in range(nv):
         for bi in range(nu):
             g = bj * nu + bi
-            for i in range(bi * block, bi * block + block):
-                for c in range(C):
-                    M[g, c] += image[j, i, c]
-    for g in range(nv * nu):
-        for c in range(C):
-            M[g, c] *= inv
+            for c in range(C):
+                acc[c] = 0.0
+            for j in range(bj * block, bj * block + block):
+                for i in range(bi * block, bi * block + block):
+                    for c in range(C):
+                        acc[c] += image[j, i, c]
+            for c in range(C):
+                M[c, g] = acc[c] * inv
     nearest = np.full(nv * nu, INFINITY)
     cdef double[::1] near = nearest
     n_reach = <Py_ssize_t>ceil(reach_px / block) + 1

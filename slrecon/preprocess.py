@@ -420,13 +420,13 @@ def fit_halos(image: np.ndarray, labels: np.ndarray, uv: np.ndarray, sums: np.nd
         return empty
     means, nearest, rows, spots, dist = _blocks(image, uv, knots[-1], block_px)
     far = nearest >= knots[-1]
-    background = _medians(np.ascontiguousarray(means[far].T)) if far.sum() >= 4 * B else np.zeros(C)
+    background = _medians(means[:, far]) if far.sum() >= 4 * B else np.zeros(C)
     is_gap = (nearest >= knots[0]) & ~far
     n_gap = int(is_gap.sum())
     if n_gap < 4 * B:
         return empty
     S = raw - area[:, None] * background
-    y_c = np.ascontiguousarray((means[is_gap] - background).T)  # (C, gaps)
+    y_c = means[:, is_gap] - background[:, None]  # (C, gaps)
     keep = is_gap[rows]
     gap_rows, gap_spot = (np.cumsum(is_gap) - 1)[rows[keep]], spots[keep]
     # gap design D[c, g, b] = sum_k P_kc phi_b(d_gk) (compiled: slrecon._kernels.gap_design)
@@ -455,7 +455,7 @@ def _median_spacing(uv: np.ndarray) -> float:
 
 
 def _blocks(image, uv, reach_px, block):
-    """The image in block x block means (G, C) (row-major, the last partial row/column dropped),
+    """The image in block x block means (C, G) (blocks row-major, the last partial row/column dropped),
     each block's distance to its nearest spot centre (G,) (inf beyond ``reach_px`` + a block), and
     every (block (E,), spot (E,), distance px (E,)) pair closer than ``reach_px``, spot by spot, each
     spot's blocks in raster order. (Compiled: slrecon._kernels.block_means_and_pairs.)"""

@@ -205,7 +205,7 @@ def test_segment_sums_spread_and_block_means_match_numpy():
     means, nearest, rows, spots, dist = block_means_and_pairs(image, uv, reach, block)
     nv, nu = H // block, W // block
     want = image[:nv * block, :nu * block].astype(np.float64).reshape(nv, block, nu, block, C).mean(axis=(1, 3))
-    np.testing.assert_allclose(means, want.reshape(-1, C), rtol=1e-12)
+    np.testing.assert_allclose(means, want.reshape(-1, C).T, rtol=1e-12)
     jj, ii = np.divmod(np.arange(nv * nu), nu)
     d = np.hypot(ii[None] * block + 1.5 - uv[:, :1], jj[None] * block + 1.5 - uv[:, 1:])  # (spots, blocks)
     close = d < reach
