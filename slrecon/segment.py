@@ -495,26 +495,62 @@ def kmeans_rows(A: np.ndarray, seeds: np.ndarray, *, max_iter: int = 100) -> np.
     Deterministic (no random initialisation: the decoder seeds one centre per regional maximum).
     Iterates until no assignment changes (or ``max_iter``); a centre that loses all its rows keeps
     its position. Returns (n,) int64 cluster index 0..K-1 (ties go to the lower index).
+
+    Lloyd's iterations exactly, with Hamerly's bounds to skip rows: each row keeps an upper bound
+    on the distance to its centre and a lower bound on the distance to any other; a row whose
+    bounds (less a rounding margin) cannot change its assignment is not recomputed. Distances
+    that are computed use Lloyd's formula |a|^2 - 2 a.c + |c|^2. The cut's embedding is block-sparse
+    (each eigenvector lives on one graph component), so a mostly-zero A is multiplied as sparse.
     """
     centres = np.array(seeds, dtype=np.float64)
     n, k = A.shape[0], centres.shape[0]
+    if n == 0 or k == 0:
+        return np.zeros(n, dtype=np.int64)
     a2 = np.einsum("ij,ij->i", A, A)
-    assign = np.full(n, -1, dtype=np.int64)
-    # the cut's embedding is block-sparse (each eigenvector lives on one graph component): products
-    # with a sparse A cost its non-zeros, not n x K x K (the same sums, in another order)
     if A.size and np.count_nonzero(A) < 0.25 * A.size:
         A = sp.csr_matrix(A)
-    for _ in range(max_iter):
-        d2 = a2[:, None] - 2.0 * np.asarray(A @ centres.T) + np.einsum("ij,ij->i", centres, centres)[None, :]
-        new = np.argmin(d2, axis=1)
-        if np.array_equal(new, assign):
-            break
-        assign = new
+
+    def sq_distances(rows):
+        sub = A[rows] if rows is not None else A
+        c2 = np.einsum("ij,ij->i", centres, centres)
+        return (a2[rows] if rows is not None else a2)[:, None] - 2.0 * np.asarray(sub @ centres.T) + c2[None, :]
+
+    def update(assign):
         counts = np.bincount(assign, minlength=k)
         sums = sp.csr_matrix((np.ones(n), (assign, np.arange(n))), shape=(k, n)) @ A
         sums = sums.toarray() if sp.issparse(sums) else sums
         filled = counts > 0
         centres[filled] = sums[filled] / counts[filled, None]
+
+    d2 = sq_distances(None)
+    assign = np.argmin(d2, axis=1)
+    two = np.partition(d2, 1, axis=1)[:, :2] if k > 1 else np.concatenate([d2, np.full((n, 1), np.inf)], axis=1)
+    upper = np.sqrt(np.maximum(d2[np.arange(n), assign], 0.0))
+    lower = np.sqrt(np.maximum(two[:, 1], 0.0))
+    margin = 1e-7 * (1.0 + np.sqrt(a2.max()))  # >> the rounding of the distance formula
+    for _ in range(max_iter - 1):
+        old = centres.copy()
+        update(assign)
+        shift = np.linalg.norm(centres - old, axis=1)
+        upper += shift[assign]
+        lower -= shift.max()
+        cc = np.sqrt(np.maximum(np.einsum("ij,ij->i", centres, centres)[:, None] - 2.0 * centres @ centres.T
+                                + np.einsum("ij,ij->i", centres, centres)[None, :], 0.0))
+        np.fill_diagonal(cc, np.inf)
+        half = 0.5 * cc.min(axis=1) if k > 1 else np.full(k, np.inf)
+        bound = np.maximum(half[assign], lower) - margin
+        check = np.flatnonzero(upper > bound)
+        if check.size == 0:
+            break
+        d2 = sq_distances(check)
+        new = np.argmin(d2, axis=1)
+        two = np.partition(d2, 1, axis=1)[:, :2] if k > 1 else np.concatenate([d2, np.full((len(check), 1), np.inf)], 1)
+        upper[check] = np.sqrt(np.maximum(d2[np.arange(len(check)), new], 0.0))
+        lower[check] = np.sqrt(np.maximum(two[:, 1], 0.0))
+        changed = new != assign[check]
+        if not changed.any():
+            break
+        assign[check] = new
     return assign
 
 
