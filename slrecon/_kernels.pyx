@@ -10,7 +10,7 @@ say so (tests/test_slrecon_kernels.py checks each against a plain-Python referen
 Not numba: loading llvmlite's LLVM into a process that runs Mitsuba's LLVM backend (drjit) breaks
 drjit's code generation ("LLVM ERROR: Cannot select"), and slbench renders and decodes in one process.
 """
-from libc.math cimport ceil, floor, INFINITY, isfinite, sqrt
+from libc.math cimport ceil, fabs, floor, INFINITY, isfinite, sqrt
 from libc.stdint cimport int32_t, int64_t
 import numpy as np
 
@@ -760,3 +760,29 @@ def spot_mask(const double[:, ::1] s, int32_t[:, ::1] basins, const double[::1] 
             if not keep[j, i]:
                 basins[j, i] = 0
     return out
+
+
+def row_differences(const double[:, ::1] s, Py_ssize_t step):
+    """The non-zero |s(j, i + 1) - s(j, i)| on every ``step``-th row, of s and of max(s, 0), in
+    one pass. Returns (positive differences of s, of max(s, 0), the number of differences)."""
+
+    cdef Py_ssize_t H = s.shape[0], W = s.shape[1], i, j, n = 0, nu = 0, nc = 0
+    cdef double d, a, b
+    cdef Py_ssize_t rows = (H + step - 1) // step if H else 0
+    total = rows * max(W - 1, 0)
+    out_u = np.empty(total)
+    out_c = np.empty(total)
+    cdef double[::1] u = out_u, c = out_c
+    for j in range(0, H, step):
+        for i in range(W - 1):
+            d = fabs(s[j, i + 1] - s[j, i])
+            if d > 0:
+                u[nu] = d
+                nu += 1
+            a = s[j, i + 1] if s[j, i + 1] > 0 else 0.0
+            b = s[j, i] if s[j, i] > 0 else 0.0
+            d = fabs(a - b)
+            if d > 0:
+                c[nc] = d
+                nc += 1
+    return out_u[:nu], out_c[:nc], total

@@ -50,6 +50,7 @@ import io as _io
 import json
 import time
 import warnings
+import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -128,6 +129,17 @@ def _spot_colours(image, labels, sums, scale):
     with np.errstate(invalid="ignore", divide="ignore"):
         sigma = np.where(norm > 0, np.sqrt(spread) / norm, np.pi / 2)
     return col, sigma
+
+
+#: each filter set's wavelength table (a FilterCurves is not modified after it is built)
+_LUTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _wavelength_lut(filters: FilterCurves) -> WavelengthLUT:
+    """``WavelengthLUT.from_filter_set`` of the filter curves, built once per FilterCurves."""
+    if filters not in _LUTS:
+        _LUTS[filters] = WavelengthLUT.from_filter_set(filters.transmission, filters.wavelength_nm)
+    return _LUTS[filters]
 
 
 def _halo_info(halo_fraction) -> dict:
@@ -213,7 +225,7 @@ def decode_image(image: np.ndarray, reference: ReferencePattern, *, channel_scal
         halo_fraction = halos.halo_fraction
         sig = np.minimum(np.hypot(sig, HALO_MODEL_ERROR * halo_fraction), np.pi / 2)
     if filters is not None and n:
-        lut = WavelengthLUT.from_filter_set(filters.transmission, filters.wavelength_nm)
+        lut = _wavelength_lut(filters)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             wl, unc = lut.estimate(col)

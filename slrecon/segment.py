@@ -60,7 +60,8 @@ import scipy.sparse as sp
 from scipy import ndimage as ndi
 from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import splu
-from slrecon._kernels import h_maxima_mask, regions_rising_to, segment_measures, spot_mask, watershed_4
+from slrecon._kernels import (h_maxima_mask, regions_rising_to, row_differences, segment_measures, spot_mask,
+                              watershed_4)
 from slrecon.preprocess import _blur, _finite, _medians, channel_sum, check_image, colour_vectors
 
 __all__ = ["Segmentation", "SegmentationWarning", "SEGMENT_METHODS", "segment", "segment_ncut",
@@ -159,22 +160,27 @@ def _h_maxima(s: np.ndarray, h: float, floor: float) -> np.ndarray:
     return h_maxima_mask(s, float(h), float(floor))
 
 
-def _noise_sigma(s: np.ndarray, step: int) -> float:
+def _noise_sigmas(s: np.ndarray, step: int) -> tuple[float, float]:
     """Robust pixel-noise sigma of an (H, W) image from horizontal neighbour differences:
-    1.4826 x median |s(j, i+1) - s(j, i)| / sqrt 2, on every ``step``-th row. Differences cancel
-    smooth backgrounds and the spots (a minority of pixels), so this sees only the noise."""
+    1.4826 x median |s(j, i+1) - s(j, i)| / sqrt 2, on every ``step``-th row; of s and of
+    max(s, 0) (one compiled pass). Differences cancel smooth backgrounds and the spots (a minority
+    of pixels), so this sees only the noise."""
     if s.shape[1] < 2:
-        return 0.0
-    d = np.abs(np.diff(s[::step], axis=1)).ravel()
-    return 1.4826 * _median_nonnegative(d) / np.sqrt(2.0)
+        return 0.0, 0.0
+    pos, pos_clipped, n = row_differences(np.ascontiguousarray(s, dtype=np.float64), int(step))
+    k = 1.4826 / np.sqrt(2.0)
+    return k * _median_positive(pos, n), k * _median_positive(pos_clipped, n)
 
 
 def _median_nonnegative(d: np.ndarray) -> float:
-    """np.median of a finite 1-D array >= 0 with many exact zeros (a clipped or flat image's
-    differences): the zeros are the lowest ranks, so only the positive values are partitioned
-    (np.partition slows down ~10x on so many ties)."""
-    n = d.size
-    positive = d[d > 0]
+    """np.median of a finite 1-D array >= 0."""
+    return _median_positive(d[d > 0], d.size)
+
+
+def _median_positive(positive: np.ndarray, n: int) -> float:
+    """np.median of n values >= 0 of which ``positive`` are the non-zero ones (a clipped or flat
+    image's differences hold many exact zeros): the zeros are the lowest ranks, so only the
+    positive values are partitioned (np.partition slows down ~10x on so many ties)."""
     zeros = n - positive.size
     lo, hi = (n - 1) // 2, n // 2
     if hi < zeros:
@@ -225,16 +231,15 @@ def find_foreground(image: np.ndarray, *, smooth_sigma: float = 1.0, ksize: int 
         s_full = channel_sum(img)
     step = max(1, int(np.sqrt(s_full.size / 65536)))  # a ~64k-pixel subsample is plenty for medians
     gain = _smoothing_gain(smooth_sigma, ksize)
-    noise = _noise_sigma(s_full, step) * gain  # before clipping at 0
+    noise, noise_clipped = (x * gain for x in _noise_sigmas(s_full, step))  # of s, and of s clipped at 0
     np.maximum(s_full, 0.0, out=s_full)
     s_sm = _blur(s_full, smooth_sigma, ksize) if smooth_sigma > 0 else s_full.copy()
     sub = s_sm[::step, ::step].ravel()
     background = float(_medians(sub))
     if real_noise_k is not None:
         real = 1.4826 * float(_medians(np.abs(sub - background)))
-        white = _noise_sigma(s_full, step) * gain
-        if white > 0 and np.isfinite(real):
-            noise_k = max(noise_k, real_noise_k * real / white)
+        if noise_clipped > 0 and np.isfinite(real):
+            noise_k = max(noise_k, real_noise_k * real / noise_clipped)
     top = float(s_sm.max())
     precision = 1e-6 * abs(top)  # ~16 float32 ulps: smoothing rounding is not a maximum
     h = max(h_rel * (top - background), noise_k * noise, precision)

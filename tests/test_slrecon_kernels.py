@@ -293,3 +293,17 @@ def test_spot_mask_matches_scipy_pieces():
         got_basins = basins.copy()
         assert np.array_equal(spot_mask(s, got_basins, level, seeds), want)
         assert np.array_equal(got_basins, np.where(want, basins, 0))
+
+
+def test_row_differences_are_numpys():
+    """The non-zero neighbour differences of s and of max(s, 0) on every step-th row."""
+    from slrecon._kernels import row_differences
+
+    rng = np.random.default_rng(11)
+    s = rng.normal(size=(17, 23))
+    s[3:6] = 0.0  # flat rows: zero differences are dropped, but counted
+    pos, pos_clipped, n = row_differences(s, 3)
+    d = np.abs(np.diff(s[::3], axis=1)).ravel()
+    dc = np.abs(np.diff(np.maximum(s, 0.0)[::3], axis=1)).ravel()
+    assert n == d.size
+    assert np.array_equal(pos, d[d > 0]) and np.array_equal(pos_clipped, dc[dc > 0])
