@@ -95,11 +95,36 @@ def _percentile(a: np.ndarray, q: float) -> float:
     index = q / 100.0 * (n - 1)
     lo = min(int(np.floor(index)), n - 1)
     part = np.partition(flat, lo)
-    t = index - lo
-    below = float(part[lo])
-    above = float(part[lo + 1:].min()) if lo + 1 < n else below
-    # numpy's lerp: from the nearer end (exact at t = 0 and t = 1)
+    above = float(part[lo + 1:].min()) if lo + 1 < n else float(part[lo])
+    return _lerp(float(part[lo]), above, index - lo)
+
+
+def _lerp(below: float, above: float, t: float) -> float:
+    """numpy's percentile interpolation: from the nearer end (exact at t = 0 and t = 1)."""
     return below + (above - below) * t if t < 0.5 else above - (above - below) * (1.0 - t)
+
+
+def _top_percentile(a: np.ndarray, q: float) -> tuple[float, np.ndarray]:
+    """(``np.percentile(a, q)``, flat indices of the values >= it) for a high q: only the values
+    above a bound from a 1-in-16 subsample are partitioned (the bound leaves >= 4x the needed
+    share above it; when it does not, the whole array is). Exact."""
+    flat = np.ravel(a)
+    n = flat.size
+    index = q / 100.0 * (n - 1)
+    lo = min(int(np.floor(index)), n - 1)
+    need = n - lo  # values at ranks >= lo
+    sub = flat[::16]
+    r = max(sub.size - 1 - 4 * (need // 16 + 1) - 8, 0)
+    cand = np.flatnonzero(flat >= np.partition(sub, r)[r]) if sub.size else np.zeros(0, np.int64)
+    if cand.size < need:  # the bound was too high: everything below it is ranked as well
+        threshold = _percentile(flat, q)
+        return threshold, np.flatnonzero(flat >= threshold)
+    values = flat[cand]
+    rank = lo - (n - cand.size)  # every value outside ``cand`` ranks below every value in it
+    part = np.partition(values, rank)
+    above = float(part[rank + 1:].min()) if rank + 1 < cand.size else float(part[rank])
+    threshold = _lerp(float(part[rank]), above, index - lo)
+    return threshold, cand[values >= threshold]
 
 
 def _blur(image: np.ndarray, sigma: float, ksize: int) -> np.ndarray:
@@ -248,9 +273,12 @@ def remove_specular(image: np.ndarray, *, threshold: float | None = None, dilati
     finite = _finite(image, where="remove_specular", intensity=intensity)
     s = intensity if intensity is not None and finite is image else channel_sum(finite)
     if threshold is None:
-        threshold = _percentile(s, DEFAULT_HIGHLIGHT_PERCENTILE)
-    seeds = (s >= threshold) & (s > 0)
-    rr, cc = np.nonzero(seeds)  # few pixels: test their colour only
+        threshold, bright = _top_percentile(s, DEFAULT_HIGHLIGHT_PERCENTILE)
+    else:
+        bright = np.flatnonzero(s >= threshold)
+    bright = bright[s.ravel()[bright] > 0]
+    rr, cc = np.divmod(bright, s.shape[1])  # few pixels: test their colour only
+    seeds = np.zeros(s.shape, dtype=bool)
     seeds[rr, cc] = spectral_angle(finite[rr, cc], np.ones(image.shape[2])) <= white_angle_rad
     if dilation_px > 0 and seeds.any():
         yy, xx = np.mgrid[-dilation_px:dilation_px + 1, -dilation_px:dilation_px + 1]

@@ -191,7 +191,7 @@ def test_remove_specular_small_highlight_among_brighter_coloured_spots():
 def test_fast_percentile_and_medians_equal_numpys():
     """The partition-based order statistics the decoder uses must give numpy's values to the bit
     (np.percentile's linear interpolation, np.median's mean of the two middle values)."""
-    from slrecon.preprocess import _medians, _percentile
+    from slrecon.preprocess import _medians, _percentile, _top_percentile
 
     rng = np.random.default_rng(0)
     for n in (1, 2, 3, 10, 1000, 1001, 65536):
@@ -201,6 +201,10 @@ def test_fast_percentile_and_medians_equal_numpys():
             assert _percentile(a, q) == np.percentile(a, q)
         rows = rng.normal(size=(4, n))
         assert np.array_equal(_medians(rows), np.median(rows, axis=-1))
+        for q in (99.0, 99.9, 100.0):  # the highlight threshold and the pixels above it
+            for values in (a, np.sort(a)):  # sorted: the subsample's bound is systematically off
+                t, idx = _top_percentile(values, q)
+                assert t == np.percentile(values, q) and np.array_equal(idx, np.flatnonzero(values >= t))
 
 
 def test_remove_specular_with_the_callers_intensity_is_the_same():
