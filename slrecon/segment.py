@@ -559,6 +559,14 @@ def kmeans_rows(A: np.ndarray, seeds: np.ndarray, *, max_iter: int = 100) -> np.
     return assign
 
 
+def _unit_rows(vecs: np.ndarray) -> np.ndarray:
+    """Rows scaled to unit length (zero rows stay zero): ``colour_vectors`` of a finite (n, k)
+    embedding, the same values without its full-size masks (the embedding is large: n x K)."""
+    norm = np.linalg.norm(vecs, axis=1, keepdims=True)
+    norm[norm == 0] = 1.0
+    return vecs / norm
+
+
 def _small_grid(fg: Foreground, *, smooth_sigma: float, ksize: int) -> tuple[np.ndarray, np.ndarray]:
     """Step 1 of the paper: the smoothed colour image and the mask at scale 0.5 (2 x 2 blocks).
 
@@ -595,7 +603,7 @@ def _ncut_labels(fg: Foreground, *, per_component: bool, smooth_sigma: float, ks
         if nodes.size * k_all * 8 > _MAX_EMBEDDING_BYTES or (k_all > n_comp and biggest > _MAX_BLOCK_NODES):
             return None
         _, vecs = laplacian_eigenvectors(W, k_all, seeds=seed_node)
-        A = colour_vectors(vecs)  # step 4: rows normalised to unit length
+        A = _unit_rows(vecs)  # step 4: rows normalised to unit length
         cluster = kmeans_rows(A, A[seed_node])
     else:
         seeds_of = [[] for _ in range(n_comp)]
@@ -611,7 +619,7 @@ def _ncut_labels(fg: Foreground, *, per_component: bool, smooth_sigma: float, ks
                 return None
             pos = np.searchsorted(members, seed_node[mk])
             _, vecs = laplacian_eigenvectors(W[members][:, members], len(mk), seeds=pos)
-            A = colour_vectors(vecs)  # rows in the order of ``members``
+            A = _unit_rows(vecs)  # rows in the order of ``members``
             cluster[members] = mk[kmeans_rows(A, A[pos])]
     # Labels back at full resolution: each mask pixel takes the label of its 2 x 2 block.
     h, w = fg.mask.shape
