@@ -8,7 +8,7 @@ slbench frame cache (rendered there first when missing, as ``slbench run`` would
 
 Prints a table (median and max over each scene's frames) and writes
 benchmarks/results/decode_tissue.json atomically. Targets (issue 5): fast <= 50 ms, ncut <= 2 s per
-frame; and the two methods' agreement (issue 5: same spots, centroids within 0.1 px for >= 99 %),
+frame, peak memory <= 1 GB (ru_maxrss of the run); and the two methods' agreement (issue 5: same spots, centroids within 0.1 px for >= 99 %),
 with each method's median centroid error against the ray-cast truth (visible spots within 3 px).
 Scoring (the truth set, metrics) is not timed: it is the harness's work, not the decoder's.
 """
@@ -20,6 +20,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUME
 import argparse
 import json
 import platform
+import resource
 import sys
 import warnings
 from pathlib import Path
@@ -41,6 +42,7 @@ from slsim.frame import write_file_atomic
 
 cv2.setNumThreads(1)
 TARGET_S = {"fast": 0.050, "ncut": 2.0}
+TARGET_MAXRSS_MB = 1024.0
 STAGES = ("preprocess", "segment", "colour", "identify", "total")
 SUITES = ("heart_phantom", "bowel")
 
@@ -123,8 +125,12 @@ def main() -> None:
               f"{100 * np.mean([a['within_0p1px'] for a in agree]):.1f} % (mean over frames); median error to the "
               f"truth fast {np.median([a['fast_truth_err_median_px'] for a in agree]):.2f} px, ncut "
               f"{np.median([a['ncut_truth_err_median_px'] for a in agree]):.2f} px", flush=True)
+    results["maxrss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+    results["target_maxrss_mb"] = TARGET_MAXRSS_MB
     write_file_atomic(args.out, json.dumps(results, indent=1) + "\n")
     print(f"targets: fast <= {1e3 * TARGET_S['fast']:.0f} ms, ncut <= {TARGET_S['ncut']:.0f} s (total, median)")
+    print(f"peak memory of the whole run (ru_maxrss, frames loaded one at a time): {results['maxrss_mb']:.0f} MB "
+          f"(target <= {TARGET_MAXRSS_MB:.0f} MB)")
     print(f"wrote {args.out}")
 
 

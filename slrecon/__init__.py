@@ -24,8 +24,9 @@ Stages (one module each; numpy in, numpy out, inputs never modified):
 ``reconstruct`` triangulation of identified spots, rejection by ray-ray residual, PLY/CSV/mesh output
 ``cli``         ``slrecon decode | calibrate | reconstruct | truth-calib`` (``python -m slrecon.cli``)
 ``synthetic_pattern``  probe-like calibrations and exact spot positions on planes/spheres, for tests
-``_kernels``    compiled inner loops (Cython, built by ``pip install``): halo sums, stack alignment,
-                polyline distances, H-maxima reconstruction, watershed
+``_kernels``    the decoder's compiled inner loops (Cython, built by ``pip install``): H-maxima
+                reconstruction, watershed, foreground regions, spot masks and measures, the halo
+                model's block means, pair sums and design, stack alignment, epipolar distances
 
 Typical use on an (H, W, C) float image::
 

@@ -102,7 +102,7 @@ class DecodeResult:
     metrics: DecodeMetrics | None = None
     match: DetectionMatch | None = None
     info: dict = field(default_factory=dict)
-    image: np.ndarray | None = None   # (H, W, C) float32 the pre-processed image (highlights removed)
+    image: np.ndarray | None = None   # (H, W, C) float32 pre-processed (highlights removed; may be the input)
     channel_scale: np.ndarray | None = None  # (C,) the factors colours were taken with
     halo_fraction: np.ndarray | None = None  # (N,) |neighbours' halo| / |own light| (None: halo=False)
 

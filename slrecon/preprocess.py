@@ -263,9 +263,10 @@ def remove_specular(image: np.ndarray, *, threshold: float | None = None, dilati
     robust default above). intensity : (H, W) float64 ``channel_sum(image)`` when the caller has
     it (not recomputed). copy : False returns the (finite) input itself when there is nothing to
     replace (for a caller that will not modify it). Returns (cleaned image (H, W, C) same dtype,
-    mask (H, W) bool of the replaced pixels). Pixels outside the mask are returned bit for bit unchanged. Limitation: an
-    image whose brightest 0.1 % is genuinely white (a white-light image of a white target) loses
-    that 0.1 % to interpolation; pass an explicit ``threshold`` (e.g. the sensor's clip level).
+    mask (H, W) bool of the replaced pixels). Pixels outside the mask are returned bit for bit
+    unchanged. Limitation: an image whose brightest 0.1 % is genuinely white (a white-light image of
+    a white target) loses that 0.1 % to interpolation; pass an explicit ``threshold`` (e.g. the
+    sensor's clip level).
     """
     image = check_image(image)
     if dilation_px < 0:
