@@ -8,7 +8,8 @@ slbench frame cache (rendered there first when missing, as ``slbench run`` would
 
 Prints a table (median and max over each scene's frames) and writes
 benchmarks/results/decode_tissue.json atomically. Targets (issue 5): fast <= 50 ms, ncut <= 2 s per
-frame, peak memory <= 1 GB (ru_maxrss of the run); and the two methods' agreement (issue 5: same spots, centroids within 0.1 px for >= 99 %),
+frame, peak memory <= 1 GB (ru_maxrss of the run); and the two methods' agreement (issue 5: same
+spots, centroids within 0.1 px for >= 99 %),
 with each method's median centroid error against the ray-cast truth (visible spots within 3 px).
 Scoring (the truth set, metrics) is not timed: it is the harness's work, not the decoder's.
 """
