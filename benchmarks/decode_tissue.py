@@ -6,7 +6,8 @@ slbench frame cache (rendered there first when missing, as ``slbench run`` would
 
     .venv/bin/python benchmarks/decode_tissue.py [--camera ms8] [--cache DIR] [--runs 1]
 
-Prints a table (median and max over each scene's frames) and writes
+Prints a table (median and max over each scene's frames of each frame's median over --runs; and of
+each frame's fastest run, the cost without the load of a shared machine) and writes
 benchmarks/results/decode_tissue.json atomically. Targets (issue 5): fast <= 50 ms, ncut <= 2 s per
 frame, peak memory <= 1 GB (ru_maxrss of the run); and the two methods' agreement (issue 5: same
 spots, centroids within 0.1 px for >= 99 %),
@@ -76,7 +77,7 @@ def time_frame(path: Path, method: str, runs: int) -> dict:
             res = decode_image(fd.image, reference, channel_scale=fd.channel_scale, method=method, filters=filters)
             rows.append(res.timings_s)
     return {stage: float(np.median([r[stage] for r in rows])) for stage in STAGES} | \
-        {"n_spots": res.n_spots, "centroids_px": res.centroids_px}
+        {"total_best": float(min(r["total"] for r in rows)), "n_spots": res.n_spots, "centroids_px": res.centroids_px}
 
 
 def agreement(path: Path, fast_px: np.ndarray, ncut_px: np.ndarray) -> dict:
@@ -116,10 +117,15 @@ def main() -> None:
             centroids[method] = [f.pop("centroids_px") for f in per_frame]
             summary = {s: {"median": float(np.median([f[s] for f in per_frame])),
                            "max": float(np.max([f[s] for f in per_frame]))} for s in STAGES}
+            # the fastest of each frame's runs: the cost without the load of this shared machine
+            summary["total_best"] = {"median": float(np.median([f["total_best"] for f in per_frame])),
+                                     "max": float(np.max([f["total_best"] for f in per_frame]))}
             summary["meets_target"] = bool(summary["total"]["median"] <= TARGET_S[method])
             results["suites"][name][method] = {"frames": per_frame, "summary": summary}
             print(f"{name:<14} {method:<6} {len(frames):>6} " + " ".join(
-                f"{1e3 * summary[s]['median']:>10.0f} / {1e3 * summary[s]['max']:<9.0f}" for s in STAGES), flush=True)
+                f"{1e3 * summary[s]['median']:>10.0f} / {1e3 * summary[s]['max']:<9.0f}" for s in STAGES) +
+                f"  (best of runs {1e3 * summary['total_best']['median']:.0f} / "
+                f"{1e3 * summary['total_best']['max']:.0f})", flush=True)
         agree = [agreement(p, f, c) for p, f, c in zip(frames, centroids["fast"], centroids["ncut"], strict=True)]
         results["suites"][name]["agreement"] = agree
         print(f"{name:<14} fast vs ncut: centroids within 0.1 px for "
