@@ -219,11 +219,6 @@ def neighbour_stacks(colours, neighbours) -> list[np.ndarray]:
     return [c[n] for n in neighbours]
 
 
-def _angle(a, b):
-    """Spectral angle between unit vectors a (..., C) and b (..., C), stable for small angles."""
-    return 2.0 * np.arctan2(np.linalg.norm(a - b, axis=-1), np.linalg.norm(a + b, axis=-1))
-
-
 def epipolar_candidates(uv, reference: ReferencePattern, *, tol_px: float = 4.0,
                         z_range_mm=DEFAULT_Z_RANGE_MM) -> tuple[np.ndarray, np.ndarray]:
     """((N, F) epipolar distance px, (N, F) bool candidate mask = distance <= tol_px and the
@@ -327,10 +322,10 @@ class _State:
         """(N, F) (theta / sigma)^2 for every spot and fibre (inf where not an epipolar candidate)."""
         if self.N == 0:
             return np.zeros((0, self.F))
-        # unit vectors: |a - b|^2 = 2 - 2 a.b, |a + b|^2 = 2 + 2 a.b, so _angle's 2 atan2(|a - b|, |a + b|)
-        # from one matrix product (an error <= 1e-8 rad near 0 from the rounding of a.b: 1e-6 of the
-        # 0.01 rad colour floor); a black spot (zero vector) gets pi / 2, as from _angle
-        # (a fibre without a colour is never a candidate)
+        # the spectral angle 2 atan2(|a - b|, |a + b|) of unit vectors, with |a -+ b|^2 = 2 -+ 2 a.b from
+        # one matrix product (an error <= 1e-8 rad near 0 from the rounding of a.b: 1e-6 of the 0.01 rad
+        # colour floor); a black spot (zero vector) gets pi / 2, as eq. 1 defines it (a fibre without a
+        # colour is never a candidate)
         dot = np.clip(self.col @ self.ref_col.T, -1.0, 1.0)
         theta = 2.0 * np.arctan2(np.sqrt(2.0 - 2.0 * dot), np.sqrt(2.0 + 2.0 * dot))
         cost = (theta / self.sigma[:, None]) ** 2

@@ -172,11 +172,6 @@ def _noise_sigmas(s: np.ndarray, step: int) -> tuple[float, float]:
     return k * _median_positive(pos, n), k * _median_positive(pos_clipped, n)
 
 
-def _median_nonnegative(d: np.ndarray) -> float:
-    """np.median of a finite 1-D array >= 0."""
-    return _median_positive(d[d > 0], d.size)
-
-
 def _median_positive(positive: np.ndarray, n: int) -> float:
     """np.median of n values >= 0 of which ``positive`` are the non-zero ones (a clipped or flat
     image's differences hold many exact zeros): the zeros are the lowest ranks, so only the

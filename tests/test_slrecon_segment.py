@@ -386,4 +386,4 @@ def test_noise_median_with_many_zeros_equals_numpys():
         for zero_share in (0.0, 0.3, 0.5, 0.7, 1.0):
             d = np.abs(rng.normal(size=n))
             d[rng.random(n) < zero_share] = 0.0
-            assert S._median_nonnegative(d) == np.median(d)
+            assert S._median_positive(d[d > 0], d.size) == np.median(d)
