@@ -322,53 +322,39 @@ def reconstruct_dilation(const double[:, ::1] marker, const double[:, ::1] mask)
         for i in range(W):
             if J[j, i] < lowest:
                 lowest = J[j, i]
-    # forward scan: the already-visited neighbours are the row above and the pixel to the left
-    for j in range(H):
+    # the neighbours already visited by a raster scan (row above, pixel to the left), and their mirror
+    cdef Py_ssize_t fdj[4]
+    cdef Py_ssize_t fdi[4]
+    fdj[:] = [-1, -1, -1, 0]
+    fdi[:] = [-1, 0, 1, -1]
+    cdef Py_ssize_t t
+    for j in range(H):  # forward scan
         for i in range(W):
             if mask[j, i] <= lowest:
                 continue
             v = J[j, i]
-            for dj in range(-1, 1):
-                nj = j + dj
-                if nj < 0:
-                    continue
-                for di in range(-1, 2):
-                    if dj == 0 and di >= 0:
-                        break
-                    ni = i + di
-                    if 0 <= ni < W and J[nj, ni] > v:
-                        v = J[nj, ni]
+            for t in range(4):
+                nj, ni = j + fdj[t], i + fdi[t]
+                if 0 <= nj and 0 <= ni < W and J[nj, ni] > v:
+                    v = J[nj, ni]
             J[j, i] = v if v < mask[j, i] else mask[j, i]
-    # backward scan, queueing the pixels that can still raise a neighbour
-    for j in range(H - 1, -1, -1):
+    for j in range(H - 1, -1, -1):  # backward scan, queueing the pixels that can still raise a neighbour
         for i in range(W - 1, -1, -1):
             if mask[j, i] <= lowest:
                 continue
             v = J[j, i]
-            for dj in range(0, 2):
-                nj = j + dj
-                if nj >= H:
-                    continue
-                for di in range(-1, 2):
-                    if dj == 0 and di <= 0:
-                        continue
-                    ni = i + di
-                    if 0 <= ni < W and J[nj, ni] > v:
-                        v = J[nj, ni]
+            for t in range(4):
+                nj, ni = j - fdj[t], i - fdi[t]
+                if nj < H and 0 <= ni < W and J[nj, ni] > v:
+                    v = J[nj, ni]
             v = v if v < mask[j, i] else mask[j, i]
             J[j, i] = v
-            for dj in range(0, 2):
-                nj = j + dj
-                if nj >= H:
-                    continue
-                for di in range(-1, 2):
-                    if dj == 0 and di <= 0:
-                        continue
-                    ni = i + di
-                    if 0 <= ni < W and J[nj, ni] < v and J[nj, ni] < mask[nj, ni] and not queued[j, i]:
-                        queued[j, i] = 1
-                        queue[tail] = j * W + i
-                        tail += 1
+            for t in range(4):
+                nj, ni = j - fdj[t], i - fdi[t]
+                if nj < H and 0 <= ni < W and J[nj, ni] < v and J[nj, ni] < mask[nj, ni] and not queued[j, i]:
+                    queued[j, i] = 1
+                    queue[tail] = j * W + i
+                    tail += 1
     # propagation (the queue is circular: a pixel is in it at most once at a time)
     while head != tail:
         p = queue[head]
@@ -677,40 +663,48 @@ def segment_measures(const int32_t[:, ::1] labels, const double[:, :] s, const d
     return count, intensity, weighted, plain, channels
 
 
+cdef Py_ssize_t _flood8(const char[:, ::1] allowed, char[:, ::1] mark, Py_ssize_t[::1] queue,
+                        Py_ssize_t tail) noexcept:
+    """8-connected flood fill: queue[:tail] holds marked start pixels (flat indices); every allowed,
+    unmarked pixel connected to them is marked and appended. Returns the queue's new length."""
+    cdef Py_ssize_t H = allowed.shape[0], W = allowed.shape[1], head = 0, p, j, i, nj, ni
+    while head < tail:
+        p = queue[head]
+        head += 1
+        j, i = p // W, p % W
+        for nj in range(max(j - 1, 0), min(j + 2, H)):
+            for ni in range(max(i - 1, 0), min(i + 2, W)):
+                if allowed[nj, ni] and not mark[nj, ni]:
+                    mark[nj, ni] = 1
+                    queue[tail] = nj * W + ni
+                    tail += 1
+    return tail
+
+
 def regions_rising_to(const double[:, ::1] s, double floor, double level):
     """The pixels of the 8-connected regions of s > floor whose maximum reaches ``level``
     (flood fill of each region, its pixels kept when its maximum is >= level). Returns (H, W) bool."""
-    cdef Py_ssize_t H = s.shape[0], W = s.shape[1], i, j, di, dj, ni, nj, head, tail, q, p
+    cdef Py_ssize_t H = s.shape[0], W = s.shape[1], i, j, tail, q
     cdef double top
     out = np.zeros((H, W), dtype=np.bool_)
     if H == 0 or W == 0:
         return out
     cdef char[:, ::1] keep = out.view(np.int8)
     cdef char[:, ::1] seen = np.zeros((H, W), dtype=np.int8)
+    above = np.asarray(s) > floor
+    cdef char[:, ::1] allowed = above.view(np.int8)
     cdef Py_ssize_t[::1] queue = np.empty(H * W, dtype=np.intp)
     for j in range(H):
         for i in range(W):
-            if seen[j, i] or not s[j, i] > floor:
+            if seen[j, i] or not allowed[j, i]:
                 continue
             seen[j, i] = 1
             queue[0] = j * W + i
-            head, tail = 0, 1
-            top = s[j, i]
-            while head < tail:
-                p = queue[head]
-                head += 1
-                nj, ni = p // W, p % W
-                if s[nj, ni] > top:
-                    top = s[nj, ni]
-                for dj in range(-1, 2):
-                    if nj + dj < 0 or nj + dj >= H:
-                        continue
-                    for di in range(-1, 2):
-                        if ni + di < 0 or ni + di >= W or seen[nj + dj, ni + di] or not s[nj + dj, ni + di] > floor:
-                            continue
-                        seen[nj + dj, ni + di] = 1
-                        queue[tail] = (nj + dj) * W + ni + di
-                        tail += 1
+            tail = _flood8(allowed, seen, queue, 1)
+            top = -INFINITY
+            for q in range(tail):
+                if s[queue[q] // W, queue[q] % W] > top:
+                    top = s[queue[q] // W, queue[q] % W]
             if top >= level:
                 for q in range(tail):
                     keep[queue[q] // W, queue[q] % W] = 1
@@ -721,8 +715,7 @@ def spot_mask(const double[:, ::1] s, int32_t[:, ::1] basins, const double[::1] 
     """The spot mask: pixels of basin b (1..K) with s >= level[b - 1], kept only in the 8-connected
     pieces of that mask that hold a seed pixel (seeds (K, 2) row, column). ``basins`` is zeroed in
     place outside the mask. Returns the mask (H, W) bool."""
-    cdef Py_ssize_t H = s.shape[0], W = s.shape[1], K = level.shape[0], i, j, di, dj, ni, nj, head = 0, tail = 0
-    cdef Py_ssize_t m, p
+    cdef Py_ssize_t H = s.shape[0], W = s.shape[1], K = level.shape[0], i, j, tail = 0, m
     cdef int32_t b
     inside = np.zeros((H, W), dtype=np.int8)
     cdef char[:, ::1] ins = inside
@@ -740,21 +733,7 @@ def spot_mask(const double[:, ::1] s, int32_t[:, ::1] basins, const double[::1] 
             keep[j, i] = 1
             queue[tail] = j * W + i
             tail += 1
-    while head < tail:
-        p = queue[head]
-        head += 1
-        j, i = p // W, p % W
-        for dj in range(-1, 2):
-            nj = j + dj
-            if nj < 0 or nj >= H:
-                continue
-            for di in range(-1, 2):
-                ni = i + di
-                if ni < 0 or ni >= W or keep[nj, ni] or not ins[nj, ni]:
-                    continue
-                keep[nj, ni] = 1
-                queue[tail] = nj * W + ni
-                tail += 1
+    _flood8(ins, keep, queue, tail)
     for j in range(H):
         for i in range(W):
             if not keep[j, i]:
