@@ -362,22 +362,22 @@ class _State:
         st_cost, support = stack_costs(a, b, self.colour_cost, cap=o.stack_cap)  # inf off the epipolar candidates
         total = cc[rows, fibres] + st_cost
         n_vec = 1 + np.maximum((a >= 0).sum(1), (b >= 0).sum(1))
-        # softmax share per spot over its candidates + none
-        conf = np.zeros(len(spots))
+        # softmax share per spot over its candidates + none (groups of pairs with one spot, sorted)
         order = np.argsort(spots, kind="stable")
-        bounds = np.flatnonzero(np.diff(spots[order])) + 1
-        for grp in np.split(order, bounds):
-            t = total[grp]
-            none = o.none_cost * n_vec[grp].max()
-            m = min(t.min(), none)
-            w = np.exp(-0.5 * (t - m))
-            conf[grp] = w / (w.sum() + np.exp(-0.5 * (none - m)))
+        start = np.flatnonzero(np.r_[True, np.diff(spots[order]) != 0])
+        group = np.repeat(np.arange(start.size), np.diff(np.r_[start, order.size]))
+        t = total[order]
+        none = o.none_cost * np.maximum.reduceat(n_vec[order], start)
+        m = np.minimum(np.minimum.reduceat(t, start), none)
+        w = np.exp(-0.5 * (t - m[group]))
+        conf = np.zeros(len(spots))
+        conf[order] = w / (np.add.reduceat(w, start) + np.exp(-0.5 * (none - m)))[group]
         ok = (conf >= o.seed_min_confidence) & (support >= o.seed_min_support) \
             & (cc[rows, fibres] <= o.max_colour_sigma**2)
         # mutual best: the fibre's lowest-cost spot among all its candidate pairs
-        best_for_fibre = {}
-        for r in np.argsort(total):
-            best_for_fibre.setdefault(fibres[r], r)
+        by_cost = np.argsort(total)
+        first_fibres, first = np.unique(fibres[by_cost], return_index=True)
+        best_for_fibre = dict(zip(first_fibres.tolist(), by_cost[first].tolist(), strict=True))
         added = 0
         for r in np.flatnonzero(ok)[np.argsort(-conf[ok], kind="stable")]:
             s, f = spots[r], fibres[r]
@@ -609,7 +609,16 @@ class _State:
         if free.size == 0:
             return 0
         best_col = np.min(self.colour_cost[free], axis=1)
-        for s in np.flatnonzero(self.fibre >= 0):
+        ident = np.flatnonzero(self.fibre >= 0)
+        # all (free, identified) pairs at once first: moves only remove candidates (the free list is
+        # fixed, a spot that receives a fibre stops being free), so none now means none at all
+        cc = self.colour_cost[free][:, self.fibre[ident]]
+        dist = np.linalg.norm(self.uv[free][:, None, :] - self.uv[ident][None, :, :], axis=2)
+        if not np.any(np.isfinite(cc) & (cc <= self.o.max_colour_sigma**2) & (cc <= best_col[:, None])
+                      & (dist <= self.o.split_max_spacings * self.spacing[ident][None, :])
+                      & (intensity[free][:, None] > intensity[ident][None, :])):
+            return 0
+        for s in ident:
             f = self.fibre[s]
             cc = self.colour_cost[free, f]
             near = np.linalg.norm(self.uv[free] - self.uv[s], axis=1) <= self.o.split_max_spacings * self.spacing[s]
