@@ -318,7 +318,7 @@ def _finalise(fg: Foreground, labels_crop: np.ndarray, full_shape: tuple[int, in
     v = np.where(flat, plain[:, 1], weighted[:, 2]) / total + r0
     area = count.astype(np.int64)
     labels = np.zeros(full_shape, dtype=np.int32)
-    labels[r0:r1, c0:c1] = new_id[labels_crop]
+    labels[r0:r1, c0:c1] = np.take(new_id, labels_crop)
     maxima_px = fg.maxima_rc[:, ::-1] + np.array([c0, r0], dtype=np.float64)
     big = area > max(_MAX_SPOT_FRACTION * full_shape[0] * full_shape[1], _MAX_SPOT_PX)
     if big.any():
