@@ -1,5 +1,5 @@
 # cython: language_level=3, boundscheck=False, wraparound=False, cdivision=True, initializedcheck=False
-"""Compiled inner loops of the decoder (built with the package; see pyproject.toml).
+"""Compiled inner loops of the decoder (built when the package is installed: setup.py).
 
 Each kernel is a loop nest that numpy could only express with large temporary arrays or a Python
 loop per spot. Callers (slrecon.preprocess, slrecon.segment, slrecon.identify, slrecon.geometry)
