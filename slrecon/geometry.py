@@ -291,7 +291,6 @@ class Calibration:
         """
         uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
         lines, z = self.epipolar_polylines(z_range_mm=z_range_mm, n_samples=n_samples, fibres=fibres)
-        F, S = lines.shape[:2]
         chord = lines[:, -1] - lines[:, 0]
         length = np.linalg.norm(chord, axis=1)
         with np.errstate(invalid="ignore", divide="ignore"):
