@@ -62,7 +62,7 @@ from slrecon.identify import STAGES, Identification, IdentifyOptions, identify
 from slrecon.io import FrameData, calibration_from_meta, read_frame, write_dir_atomic
 from slrecon.metrics import DecodeMetrics, DetectionMatch, countable_fibres, decode_metrics
 from slrecon._kernels import segment_colour_spread
-from slrecon.preprocess import _finite, channel_sum, colour_vectors, fit_halos, remove_specular, segment_sums
+from slrecon.preprocess import _finite, channel_sum, colour_vectors, fit_halos, remove_specular
 from slrecon.reference import DEFAULT_PLANE_Z_MM, ReferencePattern
 from slrecon.segment import segment
 from slrecon.wavelength import WavelengthLUT
@@ -121,7 +121,7 @@ class DecodeResult:
 
 def _spot_colours(image, labels, sums, scale):
     """(colour (n, C), sigma (n,)) of the segments (module docstring), each channel multiplied by
-    ``scale``; sums : (n, C) the segments' unscaled channel sums (slrecon.preprocess.segment_sums)."""
+    ``scale``; sums : (n, C) the segments' unscaled channel sums (Segmentation.channel_sums)."""
     scaled = sums * scale[None, :]
     col = colour_vectors(scaled)
     spread = segment_colour_spread(labels, image, scale, np.ascontiguousarray(col))
@@ -216,7 +216,7 @@ def decode_image(image: np.ndarray, reference: ReferencePattern, *, channel_scal
         labels = np.take(new, labels)  # (np.take: 1.7x faster than indexing for a frame)
     n = int(keep.sum())
     uv = seg.centroids_px[keep]
-    sums, spot_area = segment_sums(img, labels, n)
+    sums, spot_area = seg.channel_sums[keep], area[keep].astype(np.float64)  # of exactly these pixels
     col, sig = _spot_colours(img, labels, sums, scale)
     halo_fraction = None
     if halo and n >= 2:  # the halo model is linear in each channel: fitted unscaled, then scaled

@@ -89,15 +89,16 @@ class Segmentation:
 
     labels : (H, W) int32, 0 background, 1..N spots.
     centroids_px : (N, 2) float64 (u, v), intensity-weighted over each spot's pixels, weights = the
-        un-smoothed channel sum minus the spot's mask level (clipped at 0), full resolution, OpenCV
-        convention (pixel centres at integers).
+        un-smoothed channel sum minus the spot's half-height level (``CENTROID_FRACTION``, clipped at
+        0), full resolution, OpenCV convention (pixel centres at integers).
     area_px : (N,) int64 pixels per spot.
     colour : (N, C) float64 mean colour vector: the unit vector of the spot's summed channel values
         (= the mean of its pixels' colour vectors weighted by pixel brightness, renormalised).
     n_maxima : K, the regional maxima (markers) found; N <= K (a cluster may come out empty).
     intensity : (N,) float64 summed channel sum over the spot's pixels, image units x pixels.
     maxima_px : (K, 2) float64 (u, v) of each maximum (centroid of its plateau).
-    method : the method's name.
+    method : the method's name. noise_k : the noise multiple the H-maxima height was held to.
+    channel_sums : (N, C) float64 each spot's summed channel values (``colour`` is their unit vector).
     """
 
     labels: np.ndarray
@@ -109,6 +110,7 @@ class Segmentation:
     maxima_px: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     method: str = ""
     noise_k: float = float("nan")
+    channel_sums: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
 
     @property
     def n_spots(self) -> int:
@@ -291,7 +293,8 @@ def _empty(image: np.ndarray, method: str, n_maxima: int = 0) -> Segmentation:
     n_ch = image.shape[2] if isinstance(image, np.ndarray) and image.ndim == 3 else 0
     return Segmentation(labels=np.zeros(image.shape[:2], dtype=np.int32), centroids_px=np.zeros((0, 2)),
                         area_px=np.zeros(0, dtype=np.int64), colour=np.zeros((0, n_ch)), n_maxima=n_maxima,
-                        intensity=np.zeros(0), maxima_px=np.zeros((0, 2)), method=method)
+                        intensity=np.zeros(0), maxima_px=np.zeros((0, 2)), method=method,
+                        channel_sums=np.zeros((0, n_ch)))
 
 
 def _finalise(fg: Foreground, labels_crop: np.ndarray, full_shape: tuple[int, int], method: str) -> Segmentation:
@@ -326,7 +329,7 @@ def _finalise(fg: Foreground, labels_crop: np.ndarray, full_shape: tuple[int, in
               f"{_MAX_SPOT_PX} px (largest {int(area.max())} px): saturation or a bright background, not SL spots?")
     return Segmentation(labels=labels, centroids_px=np.stack([u, v], axis=1), area_px=area,
                         colour=colour_vectors(colour_sum), n_maxima=k, intensity=intensity, maxima_px=maxima_px,
-                        method=method, noise_k=fg.noise_k)
+                        method=method, noise_k=fg.noise_k, channel_sums=colour_sum)
 
 
 # --- the normalized cut ---------------------------------------------------------------------------
