@@ -525,11 +525,14 @@ def kmeans_rows(A: np.ndarray, seeds: np.ndarray, *, max_iter: int = 100) -> np.
         filled = counts > 0
         centres[filled] = sums[filled] / counts[filled, None]
 
-    d2 = sq_distances(None)
-    assign = np.argmin(d2, axis=1)
-    two = np.partition(d2, 1, axis=1)[:, :2] if k > 1 else np.concatenate([d2, np.full((n, 1), np.inf)], axis=1)
-    upper = np.sqrt(np.maximum(d2[np.arange(n), assign], 0.0))
-    lower = np.sqrt(np.maximum(two[:, 1], 0.0))
+    def nearest_two(d2):
+        """(nearest centre, distance to it, distance to the second nearest; inf with one centre)."""
+        near = np.argmin(d2, axis=1)
+        first = np.sqrt(np.maximum(d2[np.arange(len(d2)), near], 0.0))
+        second = np.sqrt(np.maximum(np.partition(d2, 1, axis=1)[:, 1], 0.0)) if k > 1 else np.full(len(d2), np.inf)
+        return near, first, second
+
+    assign, upper, lower = nearest_two(sq_distances(None))
     margin = 1e-7 * (1.0 + np.sqrt(a2.max()))  # >> the rounding of the distance formula
     for _ in range(max_iter - 1):
         old = centres.copy()
@@ -537,19 +540,15 @@ def kmeans_rows(A: np.ndarray, seeds: np.ndarray, *, max_iter: int = 100) -> np.
         shift = np.linalg.norm(centres - old, axis=1)
         upper += shift[assign]
         lower -= shift.max()
-        cc = np.sqrt(np.maximum(np.einsum("ij,ij->i", centres, centres)[:, None] - 2.0 * centres @ centres.T
-                                + np.einsum("ij,ij->i", centres, centres)[None, :], 0.0))
+        c2 = np.einsum("ij,ij->i", centres, centres)
+        cc = np.sqrt(np.maximum(c2[:, None] - 2.0 * centres @ centres.T + c2[None, :], 0.0))
         np.fill_diagonal(cc, np.inf)
         half = 0.5 * cc.min(axis=1) if k > 1 else np.full(k, np.inf)
         bound = np.maximum(half[assign], lower) - margin
         check = np.flatnonzero(upper > bound)
         if check.size == 0:
             break
-        d2 = sq_distances(check)
-        new = np.argmin(d2, axis=1)
-        two = np.partition(d2, 1, axis=1)[:, :2] if k > 1 else np.concatenate([d2, np.full((len(check), 1), np.inf)], 1)
-        upper[check] = np.sqrt(np.maximum(d2[np.arange(len(check)), new], 0.0))
-        lower[check] = np.sqrt(np.maximum(two[:, 1], 0.0))
+        new, upper[check], lower[check] = nearest_two(sq_distances(check))
         changed = new != assign[check]
         if not changed.any():
             break

@@ -159,6 +159,39 @@ def test_eigenvectors_of_separate_spots_are_the_closed_form_null_space():
     np.testing.assert_allclose(vecs @ vecs.T, ref_proj, atol=1e-9)
 
 
+def _lloyd(A, seeds, max_iter=100):
+    """Plain Lloyd's k-means, every distance recomputed each iteration. Distances by the same
+    formula |a|^2 - 2 a.c + |c|^2 as kmeans_rows (and centres as sums / counts): the zeroed rows
+    below make exact ties, which (a - c)^2 summed per coordinate would round differently."""
+    centres = np.array(seeds, dtype=np.float64)
+    a2 = np.einsum("ij,ij->i", A, A)
+    assign = np.full(len(A), -1)
+    for _ in range(max_iter):
+        new = np.argmin(a2[:, None] - 2.0 * (A @ centres.T) + np.einsum("ij,ij->i", centres, centres)[None, :],
+                        axis=1)
+        if np.array_equal(new, assign):
+            break
+        assign = new
+        for c in range(len(centres)):
+            if np.any(assign == c):
+                centres[c] = A[assign == c].sum(axis=0) / np.sum(assign == c)
+    return assign
+
+
+def test_kmeans_rows_equals_lloyds_iterations():
+    """The bounds only skip rows whose assignment cannot change: the result must be Lloyd's, on
+    overlapping clusters (many rows near boundaries), dense and block-sparse embeddings, K = 1..9."""
+    rng = np.random.default_rng(0)
+    for _ in range(60):
+        n, d, k = int(rng.integers(5, 300)), int(rng.integers(1, 10)), int(rng.integers(1, 10))
+        A = rng.normal(size=(n, d)) + rng.integers(0, 4, (n, 1)) * 1.5
+        if d > 3:
+            A[rng.random((n, d)) < 0.8] = 0.0  # mostly zeros: the sparse path
+        A /= np.maximum(np.linalg.norm(A, axis=1, keepdims=True), 1e-300)
+        seeds = A[rng.choice(n, min(k, n), replace=False)]
+        assert np.array_equal(S.kmeans_rows(A, seeds), _lloyd(A, seeds))
+
+
 def test_kmeans_rows_separates_clear_clusters():
     rng = np.random.default_rng(5)
     centres = np.eye(3)
