@@ -70,6 +70,7 @@ __all__ = ["Segmentation", "SegmentationWarning", "SEGMENT_METHODS", "segment", 
 
 _EIGH_DENSE_MAX = 1500      # graph components up to this many nodes use dense LAPACK (~0.3 s at 1500, one core)
 _EIGH_DENSE_K_RATIO = 16     # ... and larger ones when K >= nodes / 16: a big block converges slowly there
+_SHIFT_SETTLED = 0.05        # the subspace iteration's shift moves once theta_k changes by less than this in a step
 CENTROID_FRACTION = 0.5  # a spot's centroid is taken over its pixels above half its height (FWHM centroid)
 BRIGHT_BACKGROUND_FRACTION = 0.9  # median above this fraction of the maximum: a flat bright image, no spots
 _MAX_EMBEDDING_BYTES = 2**29  # (nodes x K) float64 embedding above 512 MiB: ncut falls back to watershed
@@ -383,28 +384,79 @@ def _normalised_laplacian(W: sp.spmatrix) -> sp.csr_matrix:
     return (sp.identity(W.shape[0], format="csr") - inv @ W @ inv).tocsr()
 
 
+def _factor(L: sp.csr_matrix, sigma: float):
+    """SuperLU factors of L - sigma I (symmetric ordering, diagonal pivots: an LDL^T in LU form)."""
+    shifted = (L - sigma * sp.identity(L.shape[0], format="csr")).tocsc()
+    return splu(shifted, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+
+
+def _count_below(L: sp.csr_matrix, tau: float) -> int | None:
+    """How many eigenvalues of the symmetric L lie below tau: by Sylvester's law of inertia, the
+    negative pivots of L - tau I = P^T L' D L'^T P (SuperLU's U diagonal is D when no row was swapped).
+    None when the factorisation fails (tau an eigenvalue to rounding) or swapped rows."""
+    try:
+        lu = _factor(L, tau)
+    except RuntimeError:
+        return None
+    if not np.array_equal(lu.perm_r, lu.perm_c):
+        return None
+    return int(np.count_nonzero(lu.U.diagonal() < 0))
+
+
+def _ritz_pairs(L: sp.csr_matrix, y: np.ndarray, scale: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """Ritz pairs of L in span(y) (n, m): (values (m,) ascending, vectors (n, m) orthonormal).
+    With ``scale`` (m,), y's columns times scale are nearly orthonormal and the pairs come from the
+    generalised problem (Y^T L Y) c = theta (Y^T Y) c; without it (a random block, far from
+    orthogonal), or when Y^T Y is not positive definite to rounding, y is orthonormalised by QR first."""
+    if scale is not None:
+        y = y * scale[None, :]
+        try:
+            vals, c = scipy.linalg.eigh(y.T @ (L @ y), y.T @ y)
+            return vals, y @ c
+        except np.linalg.LinAlgError:
+            pass
+    y, _ = np.linalg.qr(y)
+    vals, c = np.linalg.eigh(y.T @ (L @ y))
+    return vals, y @ c
+
+
 def _subspace_eigh(L: sp.csr_matrix, k: int, start: np.ndarray, *, tol: float = 1e-8,
                    max_iter: int = 200) -> tuple[np.ndarray, np.ndarray]:
-    """k smallest eigenpairs of a large sparse PSD L: block inverse iteration + Rayleigh-Ritz.
+    """k smallest eigenpairs of a large sparse PSD L: shift-invert block subspace iteration + Rayleigh-Ritz.
 
-    (L + 1e-6 I) is factorised once (SuperLU, symmetric ordering); each step solves for the whole
-    block, re-orthonormalises it and diagonalises L in it; it stops when every one of the k Ritz
-    pairs has residual |L x - lambda x| < tol. ``start`` (n, m >= k) is the initial block (m - k
-    extra columns speed up convergence at the k-th eigenvalue).
+    Each step solves (L - sigma I) Y = Q for the block Q of m Ritz vectors (SuperLU, factorised once
+    per shift), scales each column of Y by its Ritz value's distance to sigma (then Y ~ Q: nearly
+    orthonormal) and takes the Ritz pairs of L in span Y (``_ritz_pairs``). It stops when every one
+    of the k wanted Ritz pairs has |L x - theta x| < tol. ``start`` (n, m >= k): the initial block
+    (m - k extra columns speed up convergence at the k-th eigenvalue).
+
+    Shift. sigma starts at -1e-6 (L + 1e-6 I is positive definite); once theta_k has settled (changed
+    by < ``_SHIFT_SETTLED`` in a step) it moves to theta_k / 2, the middle of the wanted range
+    [0, lambda_k], where the slowest wanted vector converges at (lambda_k / 2) / (lambda_{m+1} - lambda_k / 2)
+    per step instead of lambda_k / lambda_{m+1} (measured: 12 -> 9 steps on a 9311-node bowel block,
+    30 -> 18 on a 4413-node heart block). A shift inside the spectrum converges to the m eigenvalues
+    nearest it, which are the m smallest only if lambda_{m+1} > 2 sigma; so it moves only if
+    Sylvester's law of inertia (``_count_below``) finds at most m eigenvalues below 3 sigma
+    (= 1.5 theta_k: then the m nearest are the m smallest, and the rate is <= 1/2). One try.
     """
-    n = L.shape[0]
-    lu = splu((L + 1e-6 * sp.identity(n, format="csc")).tocsc(), permc_spec="MMD_AT_PLUS_A",
-              diag_pivot_thresh=0.0, options={"SymmetricMode": True})
-    q, _ = np.linalg.qr(start)
-    residual = np.inf
+    n, m = start.shape
+    sigma = -1e-6
+    lu = _factor(L, sigma)
+    vals, q = None, start
+    residual, tried, previous = np.inf, False, np.inf
     for _ in range(max_iter):
-        q, _ = np.linalg.qr(lu.solve(q))
-        lq = L @ q
-        vals, rot = np.linalg.eigh(q.T @ lq)
-        q, lq = q @ rot, lq @ rot
-        residual = float(np.linalg.norm(lq[:, :k] - q[:, :k] * vals[:k], axis=0).max())
+        vals, q = _ritz_pairs(L, lu.solve(q), None if vals is None else vals - sigma)
+        residual = float(np.linalg.norm(L @ q[:, :k] - q[:, :k] * vals[:k], axis=0).max())
         if residual < tol:
             break
+        settled = abs(previous - vals[k - 1]) < _SHIFT_SETTLED * vals[k - 1]
+        previous = vals[k - 1]
+        if settled and not tried and 0.5 * vals[k - 1] > 1e-6:
+            tried = True
+            below = _count_below(L, 1.5 * vals[k - 1])
+            if below is not None and below <= m:
+                sigma = 0.5 * vals[k - 1]
+                lu = _factor(L, sigma)
     else:
         warnings.warn(f"laplacian_eigenvectors: subspace iteration stopped at residual {residual:.2g} "
                       f"(> {tol:g}) for a block of {n} nodes", SegmentationWarning, stacklevel=4)
@@ -435,9 +487,12 @@ def laplacian_eigenvectors(W: sp.spmatrix, k: int, *, seeds: np.ndarray | None =
     eq. 3 the wanted ones are the smallest (0 for each connected component of the graph).
 
     Solver. The graph's connected components are found first (``scipy.sparse.csgraph``) and each
-    block is solved alone; the k smallest eigenvalues over all blocks are kept, asking a block for
-    a quarter more eigenpairs until the selection is provably complete. This is the exact eigen-decomposition
-    of the block-diagonal matrix. Blocks of up to 1500 nodes (one spot is ~100 at half size), or with
+    block is solved alone; the k smallest eigenvalues over all blocks are kept. A block all of whose
+    computed pairs are kept may have more below the k-th: Sylvester's law of inertia counts its
+    eigenvalues below the k-th (``_count_below``, one factorisation) and the block is solved again
+    for that many + 1 only when the count exceeds what it has (a quarter more when the count fails),
+    until the selection is provably complete. This is the exact eigen-decomposition of the
+    block-diagonal matrix. Blocks of up to 1500 nodes (one spot is ~100 at half size), or with
     k >= nodes / 16, use dense LAPACK; larger ones a shift-invert block subspace iteration with Rayleigh-Ritz
     (``_subspace_eigh``). Not ``scipy.sparse.linalg.eigsh``: eigenvalue 0 has multiplicity ~127
     (one per isolated spot) and touching spots of different colour give clusters of eigenvalues
@@ -469,19 +524,27 @@ def laplacian_eigenvectors(W: sp.spmatrix, k: int, *, seeds: np.ndarray | None =
     per_block = np.bincount(comp[np.asarray(seeds, dtype=np.int64)], minlength=n_comp) if seeds is not None \
         else np.ones(n_comp, dtype=np.int64)
     solved = [_smallest_eigh(b, min(len(m), q + 1)) for b, m, q in zip(blocks, members, per_block, strict=True)]
+    complete = np.zeros(n_comp, dtype=bool)  # blocks known to have no further eigenvalue below the k-th
     while True:
         vals = np.concatenate([v for v, _ in solved])
         owner = np.concatenate([np.full(len(v), c) for c, (v, _) in enumerate(solved)])
         chosen = np.argsort(vals, kind="stable")[:k]
         used = np.bincount(owner[chosen], minlength=n_comp)
-        short = [c for c in range(n_comp) if used[c] == len(solved[c][0]) and len(solved[c][0]) < len(members[c])]
+        short = [c for c in range(n_comp) if used[c] == len(solved[c][0]) and len(solved[c][0]) < len(members[c])
+                 and not complete[c]]
         if not short:
             break
-        for c in short:  # this block's next eigenvalue might still beat the k-th: ask for more
+        kth = float(vals[chosen].max())
+        for c in short:  # this block's next eigenvalue might still beat the k-th: count, ask for more
             have = len(solved[c][0])
-            # a quarter more, not double: each extra eigenpair of a big block costs iterations (a
-            # 4413-node heart block: 46 -> 93 pairs took 3.7 s, 46 -> 57 1.0 s)
-            solved[c] = _smallest_eigh(blocks[c], min(have + max(4, have // 4), len(members[c])))
+            below = _count_below(blocks[c], kth)
+            if below is not None and below <= have:
+                complete[c] = True  # (the k-th only falls as more pairs come in: it stays complete)
+                continue
+            # without a count: a quarter more, not double (a 4413-node heart block: 46 -> 93 pairs
+            # took 3.7 s, 46 -> 57 1.0 s)
+            want = have + max(4, have // 4) if below is None else below + 1
+            solved[c] = _smallest_eigh(blocks[c], min(want, len(members[c])))
     out_vals = np.empty(k)
     out_vecs = np.zeros((n, k))
     position = np.concatenate([np.arange(len(v)) for v, _ in solved])
@@ -516,7 +579,11 @@ def kmeans_rows(A: np.ndarray, seeds: np.ndarray, *, max_iter: int = 100) -> np.
     def sq_distances(rows):
         sub = A[rows] if rows is not None else A
         c2 = np.einsum("ij,ij->i", centres, centres)
-        return (a2[rows] if rows is not None else a2)[:, None] - 2.0 * np.asarray(sub @ centres.T) + c2[None, :]
+        d2 = np.asarray(sub @ centres.T)  # (rows, K), then in place: the embedding-sized temporaries
+        d2 *= -2.0                        # are the k-means' largest allocations
+        d2 += (a2[rows] if rows is not None else a2)[:, None]
+        d2 += c2[None, :]
+        return d2
 
     def update(assign):
         counts = np.bincount(assign, minlength=k)

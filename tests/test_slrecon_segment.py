@@ -159,6 +159,68 @@ def test_eigenvectors_of_separate_spots_are_the_closed_form_null_space():
     np.testing.assert_allclose(vecs @ vecs.T, ref_proj, atol=1e-9)
 
 
+def _grid_laplacian(rows: int, cols: int) -> "S.sp.csr_matrix":
+    """Normalised Laplacian of a 4-connected rows x cols grid with smoothly varying weights: its
+    small eigenvalues are spread (no near-zero cluster), so the subspace iteration shifts."""
+    rng = np.random.default_rng(3)
+    idx = np.arange(rows * cols).reshape(rows, cols)
+    src = np.concatenate([idx[:, :-1].ravel(), idx[:-1, :].ravel()])
+    dst = np.concatenate([idx[:, 1:].ravel(), idx[1:, :].ravel()])
+    w = rng.uniform(0.5, 1.5, src.size)
+    W = S.sp.csr_matrix((np.concatenate([w, w]), (np.concatenate([src, dst]), np.concatenate([dst, src]))),
+                        shape=(rows * cols,) * 2)
+    return S._normalised_laplacian(W)
+
+
+def test_count_below_is_the_inertia():
+    L = _grid_laplacian(12, 15)
+    vals = np.linalg.eigvalsh(L.toarray())
+    for tau in (0.5 * (vals[0] + vals[1]), 0.01, 0.1, 0.5 * (vals[40] + vals[41]), 0.7):
+        assert S._count_below(L, tau) == int((vals < tau).sum())
+
+
+@pytest.mark.parametrize("settled", [S._SHIFT_SETTLED, np.inf], ids=["shift when settled", "shift asked too early"])
+def test_shifted_subspace_iteration_finds_the_smallest_eigenpairs(settled, monkeypatch):
+    """The shift moves to theta_k / 2 once theta_k settles. Asked after the first step (np.inf),
+    theta_k is still far above lambda_{m+1} and a shift there would converge to the eigenvalues
+    nearest it: the inertia count must refuse it (more than m eigenvalues below 1.5 theta_k)."""
+    monkeypatch.setattr(S, "_SHIFT_SETTLED", settled)
+    L = _grid_laplacian(30, 30)
+    k, m = 30, 48  # (measured: 43 eigenvalues below 1.5 theta_k when settled, 52 after the first step)
+    counts = []
+    count_below = S._count_below
+    monkeypatch.setattr(S, "_count_below", lambda *a: counts.append(count_below(*a)) or counts[-1])
+    start = np.random.default_rng(0).standard_normal((L.shape[0], m))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", SegmentationWarning)  # must converge
+        vals, vecs = S._subspace_eigh(L, k, start)
+    ref_vals, ref_vecs = np.linalg.eigh(L.toarray())
+    assert ref_vals[k] - ref_vals[k - 1] > 1e-4  # a gap: the subspace is well defined
+    np.testing.assert_allclose(vals, ref_vals[:k], atol=1e-12)  # residual 1e-8: eigenvalues to ~1e-16
+    np.testing.assert_allclose(vecs.T @ vecs, np.eye(k), atol=1e-10)
+    np.testing.assert_allclose(vecs @ vecs.T, ref_vecs[:, :k] @ ref_vecs[:, :k].T, atol=1e-7)
+    assert len(counts) == 1 and (counts[0] <= m) == (settled != np.inf)  # shifted when settled only
+
+
+def test_block_asked_for_more_eigenpairs_when_the_count_says_so(monkeypatch):
+    """Two components: a long grid strip (many small eigenvalues) with one seed and a small
+    well-connected block with many seeds. The strip is first asked for 2 pairs; its eigenvalues
+    below the k-th are counted (inertia) and it is solved again: the result is the dense answer."""
+    monkeypatch.setattr(S, "_EIGH_DENSE_MAX", 8)
+    strip = _grid_laplacian(4, 60)
+    W_strip = S.sp.identity(strip.shape[0]) - strip  # D^-1/2 W D^-1/2 of the strip, as a similarity
+    block = np.ones((12, 12)) - np.eye(12)
+    W = S.sp.block_diag([W_strip, S.sp.csr_matrix(block)]).tocsr()
+    W.data = np.abs(W.data)
+    k = 14
+    seeds = np.concatenate([[0], strip.shape[0] + np.arange(12)])
+    vals, vecs = S.laplacian_eigenvectors(W, k, seeds=seeds)
+    ref_vals, ref_proj = _dense_projector(W.toarray(), k)
+    np.testing.assert_allclose(vals, ref_vals, atol=1e-10)
+    np.testing.assert_allclose(vecs @ vecs.T, ref_proj, atol=1e-7)
+    assert np.count_nonzero(np.abs(vecs[:strip.shape[0]]).sum(axis=0) > 0) >= 3  # the strip gave > 2 of them
+
+
 def _lloyd(A, seeds, max_iter=100):
     """Plain Lloyd's k-means, every distance recomputed each iteration. Distances by the same
     formula |a|^2 - 2 a.c + |c|^2 as kmeans_rows (and centres as sums / counts): the zeroed rows
