@@ -10,7 +10,8 @@ spots (like the probe's pattern) and a stress case where every spot touches its 
 Prints a table and writes benchmarks/results/decode_cost.json (atomically: temporary file, then
 rename). Targets (issue 5): fast mode <= 50 ms, ncut <= 2 s per frame, peak memory <= 1 GB.
 When the frame has truth (an slsim frame), the table also gives the spots matched to the true
-visible spots (nearest within 3 px) and their centroid error.
+visible spots (nearest within 3 px) and their centroid error. Freed memory is kept in the process
+(slrecon.memory; ``--no-retain-memory``: glibc's default).
 """
 import os
 
@@ -32,6 +33,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+from slrecon.memory import retain_freed_memory
 from slrecon.segment import SEGMENT_METHODS
 from slrecon.synthetic import synthetic_frame
 
@@ -120,7 +122,10 @@ def main() -> None:
                         help="slsim frame directory or arrays.npz (default: out/demo if it exists)")
     parser.add_argument("--runs", type=int, default=7)
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "decode_cost.json")
+    parser.add_argument("--no-retain-memory", action="store_true",
+                        help="glibc's default: freed memory goes back to the kernel (page faults every frame)")
     args = parser.parse_args()
+    retained = False if args.no_retain_memory else retain_freed_memory()
     frames = []
     path = args.frame if args.frame is not None else ROOT / "out" / "demo"
     if args.frame is not None or (path / "arrays.npz").exists():
@@ -133,7 +138,7 @@ def main() -> None:
         results.append({"frame": description, "image_shape": list(image.shape), "methods": rows})
     maxrss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
     print(f"\npeak memory of the whole run (ru_maxrss): {maxrss_mb:.0f} MB (target <= {TARGET_MAXRSS_MB:.0f} MB)")
-    result = {"threads": 1, "runs": args.runs,
+    result = {"threads": 1, "runs": args.runs, "retain_freed_memory": retained,
               "machine": {"platform": platform.platform(), "processor": platform.processor(),
                           "cpu_count": os.cpu_count(), "python": platform.python_version(),
                           "numpy": np.__version__, "opencv": cv2.__version__},

@@ -13,6 +13,8 @@ frame, peak memory <= 1 GB (ru_maxrss of the run); and the two methods' agreemen
 spots, centroids within 0.1 px for >= 99 %),
 with each method's median centroid error against the ray-cast truth (visible spots within 3 px).
 Scoring (the truth set, metrics) is not timed: it is the harness's work, not the decoder's.
+Freed memory is kept in the process (slrecon.memory, as a stream decoder would run; the JSON says
+so); ``--no-retain-memory`` measures glibc's default, where each frame page-faults its arrays again.
 """
 import os
 
@@ -39,6 +41,7 @@ from slrecon.calibrate import truth_calibration
 from slrecon.decode import decode_image
 from slrecon.filters import filters_from_record
 from slrecon.io import read_frame
+from slrecon.memory import retain_freed_memory
 from slrecon.reference import ReferencePattern
 from slsim.frame import write_file_atomic
 
@@ -102,11 +105,16 @@ def main() -> None:
     parser.add_argument("--cache", type=Path, default=DEFAULT_CACHE)
     parser.add_argument("--runs", type=int, default=1)
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "decode_tissue.json")
+    parser.add_argument("--no-retain-memory", action="store_true",
+                        help="glibc's default: freed memory goes back to the kernel (page faults every frame)")
     args = parser.parse_args()
+    retained = False if args.no_retain_memory else retain_freed_memory()
     results = {"threads": 1, "runs": args.runs, "camera": args.camera, "targets_s": TARGET_S,
+               "retain_freed_memory": retained,
                "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(),
                            "python": platform.python_version(), "numpy": np.__version__, "opencv": cv2.__version__},
                "suites": {}}
+    print(f"freed memory {'kept in the process' if retained else 'returned to the kernel (glibc default)'}")
     print(f"{'suite':<14} {'method':<6} {'frames':>6} " + " ".join(f"{s + ' med/max ms':>22}" for s in STAGES))
     for name in SUITES:
         frames = suite_frames(name, args.camera, args.cache)

@@ -19,6 +19,7 @@ from slsim.config import ConfigError
 from slsim.frame import write_file_atomic
 from slrecon.decode import DecodeError
 from slrecon.io import FrameReadError
+from slrecon.memory import retain_freed_memory
 
 DEFAULT_CACHE = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "slbench" / "frames"
 
@@ -122,6 +123,8 @@ def _report(args) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(sys.argv[1:] if argv is None else list(argv))
+    if args.command in ("run", "ablate"):
+        retain_freed_memory()  # many frames decoded in one process (slrecon.memory)
     try:
         return {"run": _run, "compare": _compare, "ablate": _ablate, "report": _report}[args.command](args)
     except (ConfigError, BackendError, DecodeError, FrameReadError, OSError) as exc:
