@@ -423,10 +423,6 @@ def watershed_4(const double[:, ::1] height, const int32_t[:, ::1] markers, cons
     bucket enters the heap at once), so the heap stays small; pops come in (height, age) order.
     """
     cdef Py_ssize_t H = height.shape[0], W = height.shape[1], i, j, d, p, q, e, n_entries = 0, hn = 0, top, b
-    cdef Py_ssize_t di[4]
-    cdef Py_ssize_t dj[4]
-    di[:] = [0, -1, 1, 0]
-    dj[:] = [-1, 0, 0, 1]
     out = np.array(markers, dtype=np.int32, copy=True)
     cdef int32_t[:, ::1] lab = out
     cdef double vmin = INFINITY, vmax = -INFINITY, scale, v
@@ -448,19 +444,26 @@ def watershed_4(const double[:, ::1] height, const int32_t[:, ::1] markers, cons
     val_arr = np.empty(n_entries)
     age_arr = np.empty(n_entries, dtype=np.int64)
     idx_arr = np.empty(n_entries, dtype=np.intp)
+    col_arr = np.empty(n_entries, dtype=np.intp)
     nxt_arr = np.empty(n_entries, dtype=np.intp)
     heap_arr = np.empty(n_entries, dtype=np.intp)
     head_arr = np.full(nb, -1, dtype=np.intp)
     cdef double[::1] val = val_arr
     cdef int64_t[::1] age = age_arr
-    cdef Py_ssize_t[::1] idx = idx_arr, nxt = nxt_arr, heap = heap_arr, head = head_arr
+    cdef Py_ssize_t[::1] idx = idx_arr, col = col_arr, nxt = nxt_arr, heap = heap_arr, head = head_arr
+    cdef const double* hgt = &height[0, 0]
+    cdef const char* msk = &mask[0, 0]
+    cdef int32_t* lb = &lab[0, 0]
+    cdef Py_ssize_t nbr[4]
+    cdef Py_ssize_t dcol[4]
+    dcol[:] = [0, -1, 1, 0]
     cdef int64_t clock = 0
     cdef Py_ssize_t cur = -1
     e = 0  # the pool: every mask pixel enters at most once (the seeds first, age 0, raster order)
     for j in range(H):
         for i in range(W):
             if lab[j, i] != 0:
-                val[e], age[e], idx[e] = height[j, i], 0, j * W + i
+                val[e], age[e], idx[e], col[e] = height[j, i], 0, j * W + i, i
                 b = min(max(<Py_ssize_t>((val[e] - vmin) * scale), 0), nb - 1)
                 nxt[e] = head[b]
                 head[b] = e
@@ -485,15 +488,20 @@ def watershed_4(const double[:, ::1] height, const int32_t[:, ::1] markers, cons
         if hn > 0:
             heap[0] = heap[hn]
             _sift_down(&heap[0], hn, 0, &val[0], &age[0])
-        j, i = idx[top] // W, idx[top] % W
+        p, i = idx[top], col[top]
+        # the 4 neighbours in skimage's order (up, left, right, down), -1 off the image: flat
+        # indices and the stored column, no division in the loop
+        nbr[0] = p - W if p >= W else -1
+        nbr[1] = p - 1 if i > 0 else -1
+        nbr[2] = p + 1 if i < W - 1 else -1
+        nbr[3] = p + W if p + W < H * W else -1
         for d in range(4):
-            q = j + dj[d]
-            p = i + di[d]
-            if q < 0 or q >= H or p < 0 or p >= W or lab[q, p] != 0 or not mask[q, p]:
+            q = nbr[d]
+            if q < 0 or lb[q] != 0 or not msk[q]:
                 continue
             clock += 1
-            lab[q, p] = lab[j, i]
-            val[e], age[e], idx[e] = height[q, p], clock, q * W + p
+            lb[q] = lb[p]
+            val[e], age[e], idx[e], col[e] = hgt[q], clock, q, i + dcol[d]
             b = min(max(<Py_ssize_t>((val[e] - vmin) * scale), 0), nb - 1)
             if b <= cur:
                 heap[hn] = e

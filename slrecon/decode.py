@@ -213,7 +213,9 @@ def decode_image(image: np.ndarray, reference: ReferencePattern, *, channel_scal
     if dropped:
         new = np.zeros(seg.n_spots + 1, dtype=np.int32)
         new[1:][keep] = np.arange(1, keep.sum() + 1, dtype=np.int32)
-        labels = np.take(new, labels)  # (np.take: 1.7x faster than indexing for a frame)
+        r0, r1, c0, c1 = seg.box or (0, labels.shape[0], 0, labels.shape[1])  # (the rest is 0)
+        # in place: the segmentation is this function's own (np.take: 1.7x faster than indexing)
+        labels[r0:r1, c0:c1] = np.take(new, labels[r0:r1, c0:c1])
     n = int(keep.sum())
     uv = seg.centroids_px[keep]
     sums, spot_area = seg.channel_sums[keep], area[keep].astype(np.float64)  # of exactly these pixels

@@ -100,6 +100,8 @@ class Segmentation:
     maxima_px : (K, 2) float64 (u, v) of each maximum (centroid of its plateau).
     method : the method's name. noise_k : the noise multiple the H-maxima height was held to.
     channel_sums : (N, C) float64 each spot's summed channel values (``colour`` is their unit vector).
+    box : (row0, row1, col0, col1): every labelled pixel lies in labels[row0:row1, col0:col1] (None:
+        anywhere).
     """
 
     labels: np.ndarray
@@ -112,6 +114,7 @@ class Segmentation:
     method: str = ""
     noise_k: float = float("nan")
     channel_sums: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    box: tuple[int, int, int, int] | None = None
 
     @property
     def n_spots(self) -> int:
@@ -223,14 +226,14 @@ def find_foreground(image: np.ndarray, *, smooth_sigma: float = 1.0, ksize: int 
     height, width = img.shape[:2]
     if intensity is not None and intensity.shape != (height, width):
         raise ValueError(f"{where}: intensity has shape {intensity.shape}, the image {image.shape}")
-    s_full = channel_sum(img) if intensity is None else np.array(intensity, dtype=np.float64)
-    if not np.isfinite(s_full).all():  # a NaN/inf in any channel makes the sum non-finite: cheap test
+    s_raw = channel_sum(img) if intensity is None else np.asarray(intensity, dtype=np.float64)
+    if not np.isfinite(s_raw).all():  # a NaN/inf in any channel makes the sum non-finite: cheap test
         img = _finite(img, where=where)
-        s_full = channel_sum(img)
-    step = max(1, int(np.sqrt(s_full.size / 65536)))  # a ~64k-pixel subsample is plenty for medians
+        s_raw = channel_sum(img)
+    step = max(1, int(np.sqrt(s_raw.size / 65536)))  # a ~64k-pixel subsample is plenty for medians
     gain = _smoothing_gain(smooth_sigma, ksize)
-    noise, noise_clipped = (x * gain for x in _noise_sigmas(s_full, step))  # of s, and of s clipped at 0
-    np.maximum(s_full, 0.0, out=s_full)
+    noise, noise_clipped = (x * gain for x in _noise_sigmas(s_raw, step))  # of s, and of s clipped at 0
+    s_full = np.maximum(s_raw, 0.0)  # a new array: the caller's intensity is not modified
     s_sm = _blur(s_full, smooth_sigma, ksize) if smooth_sigma > 0 else s_full.copy()
     sub = s_sm[::step, ::step].ravel()
     background = float(_medians(sub))
@@ -330,7 +333,7 @@ def _finalise(fg: Foreground, labels_crop: np.ndarray, full_shape: tuple[int, in
               f"{_MAX_SPOT_PX} px (largest {int(area.max())} px): saturation or a bright background, not SL spots?")
     return Segmentation(labels=labels, centroids_px=np.stack([u, v], axis=1), area_px=area,
                         colour=colour_vectors(colour_sum), n_maxima=k, intensity=intensity, maxima_px=maxima_px,
-                        method=method, noise_k=fg.noise_k, channel_sums=colour_sum)
+                        method=method, noise_k=fg.noise_k, channel_sums=colour_sum, box=fg.crop)
 
 
 # --- the normalized cut ---------------------------------------------------------------------------
