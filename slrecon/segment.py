@@ -563,7 +563,12 @@ def kmeans_rows(A: np.ndarray, seeds: np.ndarray, *, max_iter: int = 100) -> np.
 
     Deterministic (no random initialisation: the decoder seeds one centre per regional maximum).
     Iterates until no assignment changes (or ``max_iter``); a centre that loses all its rows keeps
-    its position. Returns (n,) int64 cluster index 0..K-1 (ties go to the lower index).
+    its position. Returns (n,) int64 cluster index 0..K-1. Ties: first to the lower index; after
+    that a row moves only to a centre closer by more than the rounding of the distances
+    (1e-12 (1 + max |a|^2) in squared distance). Without that rule two coincident centres (two
+    maxima with equal embedding rows) trade their tied rows back and forth on rounding and the
+    iteration never ends (measured on a bowel frame: 100 iterations at a constant objective,
+    against 15 to converge).
 
     Lloyd's iterations exactly, with Hamerly's bounds to skip rows: each row keeps an upper bound
     on the distance to its centre and a lower bound on the distance to any other; a row whose
@@ -595,12 +600,22 @@ def kmeans_rows(A: np.ndarray, seeds: np.ndarray, *, max_iter: int = 100) -> np.
         filled = counts > 0
         centres[filled] = sums[filled] / counts[filled, None]
 
-    def nearest_two(d2):
-        """(nearest centre, distance to it, distance to the second nearest; inf with one centre)."""
+    tie = 1e-12 * (1.0 + float(a2.max()))  # >> the rounding of the squared-distance formula
+
+    def nearest_two(d2, current=None):
+        """(assigned centre: the nearest, or ``current`` unless another is closer by more than
+        ``tie``; distance to it; distance to the nearest other centre, inf with one centre)."""
+        rows = np.arange(len(d2))
         near = np.argmin(d2, axis=1)
-        first = np.sqrt(np.maximum(d2[np.arange(len(d2)), near], 0.0))
-        second = np.sqrt(np.maximum(np.partition(d2, 1, axis=1)[:, 1], 0.0)) if k > 1 else np.full(len(d2), np.inf)
-        return near, first, second
+        if current is not None:
+            near = np.where(d2[rows, near] > d2[rows, current] - tie, current, near)
+        mine = d2[rows, near]
+        if k > 1:
+            part = np.partition(d2, 1, axis=1)
+            other = np.where(mine <= part[:, 0], part[:, 1], part[:, 0])  # (a tied other centre: = part[:, 0])
+        else:
+            other = np.full(len(d2), np.inf)
+        return near, np.sqrt(np.maximum(mine, 0.0)), np.sqrt(np.maximum(other, 0.0))
 
     assign, upper, lower = nearest_two(sq_distances(None))
     margin = 1e-7 * (1.0 + np.sqrt(a2.max()))  # >> the rounding of the distance formula
@@ -618,7 +633,7 @@ def kmeans_rows(A: np.ndarray, seeds: np.ndarray, *, max_iter: int = 100) -> np.
         check = np.flatnonzero(upper > bound)
         if check.size == 0:
             break
-        new, upper[check], lower[check] = nearest_two(sq_distances(check))
+        new, upper[check], lower[check] = nearest_two(sq_distances(check), assign[check])
         changed = new != assign[check]
         if not changed.any():
             break

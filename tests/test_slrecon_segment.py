@@ -224,13 +224,18 @@ def test_block_asked_for_more_eigenpairs_when_the_count_says_so(monkeypatch):
 def _lloyd(A, seeds, max_iter=100):
     """Plain Lloyd's k-means, every distance recomputed each iteration. Distances by the same
     formula |a|^2 - 2 a.c + |c|^2 as kmeans_rows (and centres as sums / counts): the zeroed rows
-    below make exact ties, which (a - c)^2 summed per coordinate would round differently."""
+    below make exact ties, which (a - c)^2 summed per coordinate would round differently. The tie
+    rule of kmeans_rows: after the first assignment a row moves only to a centre closer by > tie."""
     centres = np.array(seeds, dtype=np.float64)
     a2 = np.einsum("ij,ij->i", A, A)
+    tie = 1e-12 * (1.0 + a2.max())
     assign = np.full(len(A), -1)
-    for _ in range(max_iter):
-        new = np.argmin(a2[:, None] - 2.0 * (A @ centres.T) + np.einsum("ij,ij->i", centres, centres)[None, :],
-                        axis=1)
+    rows = np.arange(len(A))
+    for it in range(max_iter):
+        d2 = a2[:, None] - 2.0 * (A @ centres.T) + np.einsum("ij,ij->i", centres, centres)[None, :]
+        new = np.argmin(d2, axis=1)
+        if it > 0:
+            new = np.where(d2[rows, new] > d2[rows, assign] - tie, assign, new)
         if np.array_equal(new, assign):
             break
         assign = new
@@ -252,6 +257,26 @@ def test_kmeans_rows_equals_lloyds_iterations():
         A /= np.maximum(np.linalg.norm(A, axis=1, keepdims=True), 1e-300)
         seeds = A[rng.choice(n, min(k, n), replace=False)]
         assert np.array_equal(S.kmeans_rows(A, seeds), _lloyd(A, seeds))
+
+
+def test_kmeans_rows_keeps_tied_rows_between_coincident_centres():
+    """Two maxima with the same embedding row give two centres equal to rounding; the rows tied
+    between them must not trade places on rounding: they stay where the first assignment (the
+    rounding) put them, and the result is Lloyd's with the tie rule, the same however many more
+    iterations are allowed (it has ended)."""
+    rng = np.random.default_rng(1)
+    v = _unit(rng.normal(size=6))[0]
+    tied = np.tile(v, (40, 1)) * (1.0 + rng.uniform(-4e-16, 4e-16, (40, 1)))  # equal to rounding
+    other = rng.normal(size=(60, 6))
+    other = _unit(other - np.outer(other @ v, v))  # orthogonal to v: never in the tied rows' clusters
+    A = np.vstack([tied, other])
+    seeds = np.vstack([v, v * (1.0 + 2.2e-16), other[:3]])
+    assign = S.kmeans_rows(A, seeds)
+    first = np.argmin(np.einsum("ij,ij->i", A, A)[:, None] - 2.0 * (A @ seeds.T)
+                      + np.einsum("ij,ij->i", seeds, seeds)[None, :], axis=1)
+    assert set(assign[:40]) <= {0, 1} and np.array_equal(assign[:40], first[:40])
+    assert np.array_equal(assign, _lloyd(A, seeds))
+    assert np.array_equal(assign, S.kmeans_rows(A, seeds, max_iter=1000))
 
 
 def test_kmeans_rows_separates_clear_clusters():
