@@ -4,8 +4,10 @@ glibc's malloc gives freed blocks above its mmap threshold (128 KiB at start, ad
 32 MiB) back to the kernel, so a decoder that allocates the same frame-sized arrays for every frame
 page-faults them in again each time, and numpy asks for transparent huge pages for arrays of
 >= 4 MiB. How much a fault costs depends on the machine: on this project's 2-core CI-class VM a
-2 MiB huge-page fault took ~35 ms after a large free (measured: the ncut k-means of one bowel frame,
-12 huge-page faults, 575-765 ms against 85 ms with its memory already mapped).
+2 MiB huge-page fault took ~30 ms after a large free (measured: the ncut k-means of one bowel frame,
+~12 huge-page faults, 430 ms against 85 ms with its memory already mapped; a whole ncut decode,
+interleaved runs, 0.90 s against 1.2-1.3 s on the heart phantom, 1.03-1.07 against 1.14-1.17 s on
+the bowel; the fast decode, whose arrays glibc keeps by itself, is unchanged).
 
 ``retain_freed_memory`` keeps freed memory in the process for reuse: a stream of frames then
 runs without page faults after the first (the steady state a video decoder is in). It is
