@@ -394,7 +394,7 @@ def _robust_lstsq(D: np.ndarray, y: np.ndarray, passes: int = 2) -> np.ndarray:
 
 
 def spot_halos(image: np.ndarray, labels: np.ndarray, centres_px, *, inner_spacings: float = HALO_INNER_SPACINGS,
-               reach_spacings: float = HALO_REACH_SPACINGS, n_knots: int = 8, n_rounds: int = 3,
+               reach_spacings: float = HALO_REACH_SPACINGS, n_knots: int = 8, n_rounds: int = 2,
                block_px: int = 4) -> SpotHalos:
     """Separate each spot's own light from its neighbours' halos (subsurface scattering).
 
@@ -412,7 +412,11 @@ def spot_halos(image: np.ndarray, labels: np.ndarray, centres_px, *, inner_spaci
     the spots' tails only, so the fit is blind to the cores' shapes, which vary with depth and
     incidence), each fit repeated once without the blocks whose residual exceeds 3 MADs
     (undetected spots, highlight remains). Rounds alternate: tau from the gaps given P, then
-    P = segment sum - halo, starting from P = segment sum; the halo of spot j is the sum over its
+    P = segment sum - halo, starting from P = segment sum; ``n_rounds`` = 2: the iteration has
+    settled by then (the colours' angle to the true fibre colours on the heart and bowel suite
+    frames with 2 / 3 / 4 rounds: 90th percentile 5.51 / 5.48 / 5.53 deg heart 8-band, 36.8 / 37.1 /
+    37.0 deg bowel 8-band, medians within 0.07 deg; identification the same but for 1 spot in 1269
+    on the bowel); the halo of spot j is the sum over its
     pixels x and the other spots k of P_k tau(max(|x - x_k|, r0)). On a frame without subsurface
     scattering the gaps are dark, tau ~ 0 and ``own`` = the segment sums. Fewer than 2 spots, or
     fewer gap blocks than 4 x n_knots: no model (halo 0, background 0).
@@ -434,7 +438,7 @@ def segment_sums(image: np.ndarray, labels: np.ndarray, n: int) -> tuple[np.ndar
 
 def fit_halos(image: np.ndarray, labels: np.ndarray, uv: np.ndarray, sums: np.ndarray, area: np.ndarray, *,
               inner_spacings: float = HALO_INNER_SPACINGS, reach_spacings: float = HALO_REACH_SPACINGS,
-              n_knots: int = 8, n_rounds: int = 3, block_px: int = 4) -> SpotHalos:
+              n_knots: int = 8, n_rounds: int = 2, block_px: int = 4) -> SpotHalos:
     """``spot_halos`` given the segments' sums and areas (``segment_sums``), for a finite image."""
     C = image.shape[2]
     N = len(uv)
