@@ -26,6 +26,7 @@ def halo_pair_sums(const int32_t[:, ::1] labels, const double[:, ::1] uv, const 
     """
     cdef Py_ssize_t H = labels.shape[0], W = labels.shape[1], N = uv.shape[0], B = knots.shape[0] - 1
     cdef double R = knots[B], k0 = knots[0], step = knots[1] - knots[0], d, x, t, dx, dy
+    cdef double R2 = R * R * (1.0 + 1e-9)
     cdef Py_ssize_t i, j, k, b, c, owner, q, n_px = 0, cell, gx, gy, cx, cy, e
     if N == 0 or not R > 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, B))
@@ -110,7 +111,10 @@ def halo_pair_sums(const int32_t[:, ::1] labels, const double[:, ::1] uv, const 
             hit = 0
             for q in range(q0, q1):
                 dx, dy = px_i[q] - u, px_j[q] - v
-                d = sqrt(dx * dx + dy * dy)
+                d = dx * dx + dy * dy
+                if d > R2:  # surely out of reach (R2 a little above R^2): no square root
+                    continue
+                d = sqrt(d)
                 if not d < R:
                     continue
                 x = (d - k0) / step
