@@ -570,7 +570,7 @@ def kmeans_rows(A: np.ndarray, seeds: np.ndarray, *, max_iter: int = 100) -> np.
     iteration never ends (measured on a bowel frame: 100 iterations at a constant objective,
     against 15 to converge).
 
-    Lloyd's iterations exactly, with Hamerly's bounds to skip rows: each row keeps an upper bound
+    Lloyd's iterations (with that rule) exactly, with Hamerly's bounds to skip rows: each row keeps an upper bound
     on the distance to its centre and a lower bound on the distance to any other; a row whose
     bounds (less a rounding margin) cannot change its assignment is not recomputed. Distances
     that are computed use Lloyd's formula |a|^2 - 2 a.c + |c|^2. The cut's embedding is block-sparse
