@@ -26,6 +26,7 @@ import json
 import platform
 import resource
 import sys
+import time
 import warnings
 from pathlib import Path
 
@@ -99,6 +100,21 @@ def agreement(path: Path, fast_px: np.ndarray, ncut_px: np.ndarray) -> dict:
     return out
 
 
+def machine_probe_ms(repeats: int = 20) -> float:
+    """The machine's speed now: the fastest of ``repeats`` channel sums (slrecon.preprocess.channel_sum,
+    one BLAS pass) of a 1024 x 768 x 8 float32 frame, ms. On a shared host the decode times move with
+    it (here 2.0 ms quiet, up to ~3 ms loaded); the JSON keeps it before and after the run."""
+    from slrecon.preprocess import channel_sum
+
+    frame = np.random.default_rng(0).random((768, 1024, 8), dtype=np.float32)
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        channel_sum(frame)
+        best = min(best, time.perf_counter() - t0)
+    return 1e3 * best
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--camera", default="ms8")
@@ -109,6 +125,7 @@ def main() -> None:
                         help="glibc's default: freed memory goes back to the kernel (page faults every frame)")
     args = parser.parse_args()
     retained = False if args.no_retain_memory else retain_freed_memory()
+    probe_before = machine_probe_ms()
     results = {"threads": 1, "runs": args.runs, "camera": args.camera, "targets_s": TARGET_S,
                "retain_freed_memory": retained,
                "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(),
@@ -141,9 +158,12 @@ def main() -> None:
               f"truth fast {np.median([a['fast_truth_err_median_px'] for a in agree]):.2f} px, ncut "
               f"{np.median([a['ncut_truth_err_median_px'] for a in agree]):.2f} px", flush=True)
     results["maxrss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+    results["machine_probe_ms"] = {"before": probe_before, "after": machine_probe_ms()}
     results["target_maxrss_mb"] = TARGET_MAXRSS_MB
     write_file_atomic(args.out, json.dumps(results, indent=1) + "\n")
     print(f"targets: fast <= {1e3 * TARGET_S['fast']:.0f} ms, ncut <= {TARGET_S['ncut']:.0f} s (total, median)")
+    print(f"machine speed probe (one-core channel sum of a frame, fastest of 20): "
+          f"{results['machine_probe_ms']['before']:.2f} ms before, {results['machine_probe_ms']['after']:.2f} ms after")
     print(f"peak memory of the whole run (ru_maxrss, frames loaded one at a time): {results['maxrss_mb']:.0f} MB "
           f"(target <= {TARGET_MAXRSS_MB:.0f} MB)")
     print(f"wrote {args.out}")
