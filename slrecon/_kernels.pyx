@@ -754,18 +754,23 @@ def spot_mask(const double[:, ::1] s, int32_t[:, ::1] basins, const double[::1] 
 
 
 def row_differences(const double[:, ::1] s, Py_ssize_t step):
-    """The non-zero |s(j, i + 1) - s(j, i)| on every ``step``-th row, of s and of max(s, 0), in
-    one pass. Returns (positive differences of s, of max(s, 0), the number of differences)."""
+    """The non-zero |s(j, i + 1) - s(j, i)| for every ``step``-th row j and column i, of s and of
+    max(s, 0), in one pass. Returns (positive differences of s, of max(s, 0), the number of
+    differences)."""
 
     cdef Py_ssize_t H = s.shape[0], W = s.shape[1], i, j, n = 0, nu = 0, nc = 0
     cdef double d, a, b
     cdef Py_ssize_t rows = (H + step - 1) // step if H else 0
-    total = rows * max(W - 1, 0)
+    cdef Py_ssize_t cols = (W - 1 + step - 1) // step if W > 1 else 0
+    total = rows * cols
     out_u = np.empty(total)
     out_c = np.empty(total)
     cdef double[::1] u = out_u, c = out_c
-    for j in range(0, H, step):
-        for i in range(W - 1):
+    cdef Py_ssize_t jj, ii
+    for jj in range(rows):  # (not range(0, H, step): a variable step compiles to Python's range)
+        j = jj * step
+        for ii in range(cols):
+            i = ii * step
             d = fabs(s[j, i + 1] - s[j, i])
             if d > 0:
                 u[nu] = d

@@ -168,8 +168,8 @@ def _h_maxima(s: np.ndarray, h: float, floor: float) -> np.ndarray:
 
 def _noise_sigmas(s: np.ndarray, step: int) -> tuple[float, float]:
     """Robust pixel-noise sigma of an (H, W) image from horizontal neighbour differences:
-    1.4826 x median |s(j, i+1) - s(j, i)| / sqrt 2, on every ``step``-th row; of s and of
-    max(s, 0) (one compiled pass). Differences cancel smooth backgrounds and the spots (a minority
+    1.4826 x median |s(j, i+1) - s(j, i)| / sqrt 2, at every ``step``-th row and column; of s and
+    of max(s, 0) (one compiled pass). Differences cancel smooth backgrounds and the spots (a minority
     of pixels), so this sees only the noise."""
     if s.shape[1] < 2:
         return 0.0, 0.0

@@ -296,14 +296,15 @@ def test_spot_mask_matches_scipy_pieces():
 
 
 def test_row_differences_are_numpys():
-    """The non-zero neighbour differences of s and of max(s, 0) on every step-th row."""
+    """The non-zero neighbour differences of s and of max(s, 0) at every step-th row and column."""
     from slrecon._kernels import row_differences
 
     rng = np.random.default_rng(11)
     s = rng.normal(size=(17, 23))
     s[3:6] = 0.0  # flat rows: zero differences are dropped, but counted
     pos, pos_clipped, n = row_differences(s, 3)
-    d = np.abs(np.diff(s[::3], axis=1)).ravel()
-    dc = np.abs(np.diff(np.maximum(s, 0.0)[::3], axis=1)).ravel()
+    c = np.maximum(s, 0.0)
+    d = np.abs(s[::3, 1::3] - s[::3, 0:-1:3]).ravel()  # pairs (i, i + 1), i = 0, 3, ..., < 22
+    dc = np.abs(c[::3, 1::3] - c[::3, 0:-1:3]).ravel()
     assert n == d.size
     assert np.array_equal(pos, d[d > 0]) and np.array_equal(pos_clipped, dc[dc > 0])
