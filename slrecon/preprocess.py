@@ -355,14 +355,16 @@ def _hat_weights(d: np.ndarray, knots: np.ndarray) -> tuple[np.ndarray, np.ndarr
 def _medians(a: np.ndarray) -> np.ndarray:
     """``np.median(a, axis=-1)`` of a finite (..., n) array, n >= 1, by one partition at the lower
     middle (np.median's two-rank partition costs ~5x as much); the mean of the two middle values
-    for even n, as numpy computes it."""
+    for even n, as numpy computes it. Row by row: np.partition along an axis of a few long rows
+    takes ~1.8x the time of partitioning each (8 x 34k: 1.7 vs 1.0 ms)."""
     n = a.shape[-1]
     lo = (n - 1) // 2
-    part = np.partition(a, lo, axis=-1)
-    below = part[..., lo]
-    if n % 2:
-        return below
-    return (below + part[..., lo + 1:].min(axis=-1)) / 2.0
+    rows = a.reshape(-1, n)
+    out = np.empty(len(rows))
+    for i, row in enumerate(rows):
+        part = np.partition(row, lo)
+        out[i] = part[lo] if n % 2 else (part[lo] + part[lo + 1:].min()) / 2.0
+    return out.reshape(a.shape[:-1])
 
 
 def _robust_lstsq(D: np.ndarray, y: np.ndarray, passes: int = 2) -> np.ndarray:
@@ -452,14 +454,14 @@ def fit_halos(image: np.ndarray, labels: np.ndarray, uv: np.ndarray, sums: np.nd
     if N < 2 or not spacing > 0:
         return empty
     means, nearest, rows, spots, dist = _blocks(image, uv, knots[-1], block_px)
-    far = nearest >= knots[-1]
-    background = _medians(means[:, far]) if far.sum() >= 4 * B else np.zeros(C)
-    is_gap = (nearest >= knots[0]) & ~far
+    far = np.flatnonzero(nearest >= knots[-1])
+    background = _medians(np.take(means, far, axis=1)) if far.size >= 4 * B else np.zeros(C)
+    is_gap = (nearest >= knots[0]) & (nearest < knots[-1])
     n_gap = int(is_gap.sum())
     if n_gap < 4 * B:
         return empty
     S = raw - area[:, None] * background
-    y_c = means[:, is_gap] - background[:, None]  # (C, gaps)
+    y_c = np.take(means, np.flatnonzero(is_gap), axis=1) - background[:, None]  # (C, gaps)
     keep = is_gap[rows]
     gap_rows, gap_spot = (np.cumsum(is_gap) - 1)[rows[keep]], spots[keep]
     # gap design D[c, g, b] = sum_k P_kc phi_b(d_gk) (compiled: slrecon._kernels.gap_design)

@@ -201,6 +201,9 @@ def test_fast_percentile_and_medians_equal_numpys():
             assert _percentile(a, q) == np.percentile(a, q)
         rows = rng.normal(size=(4, n))
         assert np.array_equal(_medians(rows), np.median(rows, axis=-1))
+        assert _medians(a) == np.median(a) and _medians(a).shape == ()
+        cube = rng.normal(size=(2, 3, n))
+        assert np.array_equal(_medians(cube), np.median(cube, axis=-1))
         for q in (99.0, 99.9, 100.0):  # the highlight threshold and the pixels above it
             for values in (a, np.sort(a)):  # sorted: the subsample's bound is systematically off
                 t, idx = _top_percentile(values, q)
