@@ -458,8 +458,10 @@ def _subspace_eigh(L: sp.csr_matrix, k: int, start: np.ndarray, *, tol: float = 
             tried = True
             below = _count_below(L, 1.5 * vals[k - 1])
             if below is not None and below <= m:
-                sigma = 0.5 * vals[k - 1]
-                lu = _factor(L, sigma)
+                try:
+                    lu, sigma = _factor(L, 0.5 * vals[k - 1]), 0.5 * vals[k - 1]
+                except RuntimeError:  # the shift is an eigenvalue to rounding: stay where it was
+                    pass
     else:
         warnings.warn(f"laplacian_eigenvectors: subspace iteration stopped at residual {residual:.2g} "
                       f"(> {tol:g}) for a block of {n} nodes", SegmentationWarning, stacklevel=4)

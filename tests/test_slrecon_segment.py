@@ -202,6 +202,29 @@ def test_shifted_subspace_iteration_finds_the_smallest_eigenpairs(settled, monke
     assert len(counts) == 1 and (counts[0] <= m) == (settled != np.inf)  # shifted when settled only
 
 
+def test_shift_that_cannot_be_factorised_is_not_taken(monkeypatch):
+    """SuperLU refuses an exactly singular L - sigma I (the shift an eigenvalue to rounding): the
+    iteration must keep its unshifted factor and still converge, not fail."""
+    factor = S._factor
+    positive = []  # the shifts asked for: first the inertia count's (1.5 theta_k), then the move's
+
+    def refusing(L, sigma):
+        if sigma > 0:
+            positive.append(sigma)
+            if len(positive) == 2:
+                raise RuntimeError("Factor is exactly singular")
+        return factor(L, sigma)
+
+    monkeypatch.setattr(S, "_factor", refusing)
+    L = _grid_laplacian(30, 30)
+    start = np.random.default_rng(0).standard_normal((L.shape[0], 48))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", SegmentationWarning)
+        vals, _ = S._subspace_eigh(L, 30, start)
+    assert len(positive) == 2  # the count passed and the move was refused
+    np.testing.assert_allclose(vals, np.linalg.eigvalsh(L.toarray())[:30], atol=1e-12)
+
+
 def test_block_asked_for_more_eigenpairs_when_the_count_says_so(monkeypatch):
     """Two components: a long grid strip (many small eigenvalues) with one seed and a small
     well-connected block with many seeds. The strip is first asked for 2 pairs; its eigenvalues
