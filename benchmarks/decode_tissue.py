@@ -15,6 +15,8 @@ with each method's median centroid error against the ray-cast truth (visible spo
 Scoring (the truth set, metrics) is not timed: it is the harness's work, not the decoder's.
 Freed memory is kept in the process (slrecon.memory, as a stream decoder would run; the JSON says
 so); ``--no-retain-memory`` measures glibc's default, where each frame page-faults its arrays again.
+A machine speed probe (``machine_probe_ms``) is taken before and after: on a shared host compare
+runs only next to their probes, or interleave the versions being compared.
 """
 import os
 
