@@ -59,6 +59,7 @@ candidates under the cost model.
 from __future__ import annotations
 
 import heapq
+import math
 import weakref
 from dataclasses import dataclass, field, replace
 
@@ -257,32 +258,35 @@ def stack_costs(spot_stack_idx, fibre_stack_idx, cost_matrix, *, cap: float) -> 
 
 # --- step 4: local registration --------------------------------------------------------------------------
 
-def _fit_similarity(src, dst):
-    """Least-squares similarity dst ~ s R src + t: returns (2, 3) matrix."""
+def _fit_transform(src, dst, *, affine: bool = True) -> tuple[np.ndarray | None, int]:
+    """Least-squares map of the points src (k, 2) onto dst (k, 2): (T (2, 3), kind).
+
+    kind 0: affine, when ``affine``, k >= 3 and the centred sources spread in 2-D (their second
+    singular value >= 0.35 x the first and > 1e-9: a thinner spread cannot fix the second axis);
+    kind 1: a similarity dst ~ s R src + t (k >= 2, the sources not all at one point);
+    (None, 2) otherwise. Both from the centred sums a^T a and a^T b (2 x 2 each), the normal
+    equations ``_loo_residuals_image`` solves for all spots at once (equal to a general least-squares
+    solver's answer to rounding, at a fraction of its cost for a handful of points).
+    """
     ms, md = src.mean(axis=0), dst.mean(axis=0)
     a, b = src - ms, dst - md
-    var = np.sum(a**2)
-    if var <= 1e-12:
-        return None
-    sxx = np.sum(a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1])
-    sxy = np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])
-    c, s = sxx / var, sxy / var
-    A = np.array([[c, -s], [s, c]])
-    return np.column_stack([A, md - A @ ms])
-
-
-def _fit_affine(src, dst):
-    """Least-squares affine (2, 3), or None when the source points are (nearly) collinear."""
-    if len(src) < 3:
-        return None
-    ms = src.mean(axis=0)
-    a = src - ms
-    sv = np.linalg.svd(a, compute_uv=False)
-    if sv[1] < 0.35 * sv[0] or sv[1] < 1e-9:  # too thin a spread to fix the second axis
-        return None
-    X = np.column_stack([src, np.ones(len(src))])
-    T, *_ = np.linalg.lstsq(X, dst, rcond=None)
-    return T.T
+    (xx, xy), (_, yy) = (a.T @ a).tolist()  # plain floats: 2 x 2 algebra costs less than numpy calls
+    (p, q), (r, t) = (a.T @ b).tolist()      # a^T b = [[p, q], [r, t]]
+    (mu, mv), (du, dv) = ms.tolist(), md.tolist()
+    if affine and len(src) >= 3:
+        tr, det = xx + yy, xx * yy - xy * xy
+        root = math.sqrt(max(tr * tr / 4.0 - det, 0.0))
+        sv0, sv1 = math.sqrt(max(tr / 2.0 + root, 0.0)), math.sqrt(max(tr / 2.0 - root, 0.0))
+        if not (sv1 < 0.35 * sv0 or sv1 < 1e-9):
+            # lin = (a^T a)^-1 a^T b (b ~ a lin), and dst ~ A (src - ms) + md with A = lin^T
+            l00, l01 = (yy * p - xy * r) / det, (yy * q - xy * t) / det
+            l10, l11 = (xx * r - xy * p) / det, (xx * t - xy * q) / det
+            return np.array([[l00, l10, du - l00 * mu - l10 * mv], [l01, l11, dv - l01 * mu - l11 * mv]]), 0
+    var = xx + yy
+    if len(src) < 2 or var <= 1e-12:
+        return None, 2
+    c, s = (p + t) / var, (q - r) / var
+    return np.array([[c, -s, du - c * mu + s * mv], [s, c, dv - s * mu - c * mv]]), 1
 
 
 def _apply(T, pts):
@@ -394,7 +398,7 @@ class _State:
         s = np.flatnonzero(self.fibre >= 0)
         if len(s) < 2:
             return None
-        return _fit_similarity(self.ref_uv[self.fibre[s]], self.uv[s])
+        return _fit_transform(self.ref_uv[self.fibre[s]], self.uv[s], affine=False)[0]
 
     def _support(self, s):
         """Identified spots to register s against: its identified Delaunay neighbours when there are
@@ -422,17 +426,13 @@ class _State:
         ps = self.o.pos_sigma
         if self.o.registration == "image":
             src, dst = self.ref_uv[self.fibre[ring]], self.uv[ring]
-            T, sig = None, None
-            if len(ring) >= 3:
-                T, sig = _fit_affine(src, dst), ps[0]
-            if T is None and len(ring) >= 2:
-                T, sig = _fit_similarity(src, dst), ps[1]
-            if T is None:
+            T, kind = _fit_transform(src, dst)
+            if T is None:  # one support point (or all at one): the global similarity's rotation and scale
                 if gsim is None:
                     return None, None
                 A = gsim[:, :2]
-                T, sig = np.column_stack([A, dst[0] - A @ src[0]]), ps[2]
-            return _apply(T, self.ref_uv[cand]), sig
+                T = np.column_stack([A, dst[0] - A @ src[0]])
+            return _apply(T, self.ref_uv[cand]), ps[kind]
         # "depth": inverse depth of the identified spots, a plane in (u, v) (a planar patch) or their median
         w = 1.0 / self.depth[ring, self.fibre[ring]]
         ok = np.isfinite(w)
@@ -567,7 +567,7 @@ class _State:
         md = dst.sum(axis=1) / k[:, None]
         a = (src - ms[:, None]) * w[..., None]
         b = (dst - md[:, None]) * w[..., None]
-        # affine where >= 3 points spread in 2-D (singular values of the centred source, as _fit_affine)
+        # affine where >= 3 points spread in 2-D (singular values of the centred source, as _fit_transform)
         cov = np.einsum("sni,snj->sij", a, a)
         tr, det = cov[:, 0, 0] + cov[:, 1, 1], cov[:, 0, 0] * cov[:, 1, 1] - cov[:, 0, 1] ** 2
         root = np.sqrt(np.maximum(tr**2 / 4 - det, 0.0))
