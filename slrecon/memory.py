@@ -13,7 +13,7 @@ the bowel; the fast decode, whose arrays glibc keeps by itself, is unchanged).
 runs without page faults after the first (the steady state a video decoder is in). It is
 process-wide, so it is called by the programs that decode many frames (``slbench``, the decode
 benchmarks), never on import. The price is a higher peak: freed blocks are reused where they fit,
-so the heap fragments (benchmarks/decode_tissue.py: peak 386 MB with glibc's default, 476 MB retained).
+so the heap fragments (benchmarks/decode_tissue.py: peak 386 MB with glibc's default, 474 MB retained).
 """
 from __future__ import annotations
 
