@@ -59,7 +59,6 @@ candidates under the cost model.
 from __future__ import annotations
 
 import heapq
-import math
 import weakref
 from dataclasses import dataclass, field, replace
 
@@ -258,11 +257,30 @@ def stack_costs(spot_stack_idx, fibre_stack_idx, cost_matrix, *, cap: float) -> 
 
 # --- step 4: local registration --------------------------------------------------------------------------
 
+#: centred points fix a second axis (an affine map, a plane) when their second singular value is
+#: >= _SPREAD_RATIO x the first and >= _SPREAD_MIN px
+_SPREAD_RATIO = 0.35
+_SPREAD_MIN = 1e-9
+
+
+def _singular_values_2d(xx, xy, yy):
+    """(sv0, sv1) singular values of centred 2-D points from their second moments sum x^2, sum x y,
+    sum y^2 (closed form of the 2 x 2 eigenvalues; scalars or arrays)."""
+    tr, det = xx + yy, xx * yy - xy * xy
+    root = np.sqrt(np.maximum(tr * tr / 4.0 - det, 0.0))
+    return np.sqrt(np.maximum(tr / 2.0 + root, 0.0)), np.sqrt(np.maximum(tr / 2.0 - root, 0.0))
+
+
+def _spreads_in_2d(sv0, sv1):
+    """Whether points with singular values sv0 >= sv1 spread enough to fix a second axis (scalars or arrays)."""
+    return (sv1 >= _SPREAD_RATIO * sv0) & (sv1 >= _SPREAD_MIN)
+
+
 def _fit_transform(src, dst, *, affine: bool = True) -> tuple[np.ndarray | None, int]:
     """Least-squares map of the points src (k, 2) onto dst (k, 2): (T (2, 3), kind).
 
-    kind 0: affine, when ``affine``, k >= 3 and the centred sources spread in 2-D (their second
-    singular value >= 0.35 x the first and > 1e-9: a thinner spread cannot fix the second axis);
+    kind 0: affine, when ``affine``, k >= 3 and the centred sources spread in 2-D (``_spreads_in_2d``:
+    a thinner spread cannot fix the second axis);
     kind 1: a similarity dst ~ s R src + t (k >= 2, the sources not all at one point);
     (None, 2) otherwise. Both from the centred sums a^T a and a^T b (2 x 2 each), the normal
     equations ``_loo_residuals_image`` solves for all spots at once (equal to a general least-squares
@@ -273,15 +291,12 @@ def _fit_transform(src, dst, *, affine: bool = True) -> tuple[np.ndarray | None,
     (xx, xy), (_, yy) = (a.T @ a).tolist()  # plain floats: 2 x 2 algebra costs less than numpy calls
     (p, q), (r, t) = (a.T @ b).tolist()      # a^T b = [[p, q], [r, t]]
     (mu, mv), (du, dv) = ms.tolist(), md.tolist()
-    if affine and len(src) >= 3:
-        tr, det = xx + yy, xx * yy - xy * xy
-        root = math.sqrt(max(tr * tr / 4.0 - det, 0.0))
-        sv0, sv1 = math.sqrt(max(tr / 2.0 + root, 0.0)), math.sqrt(max(tr / 2.0 - root, 0.0))
-        if not (sv1 < 0.35 * sv0 or sv1 < 1e-9):
-            # lin = (a^T a)^-1 a^T b (b ~ a lin), and dst ~ A (src - ms) + md with A = lin^T
-            l00, l01 = (yy * p - xy * r) / det, (yy * q - xy * t) / det
-            l10, l11 = (xx * r - xy * p) / det, (xx * t - xy * q) / det
-            return np.array([[l00, l10, du - l00 * mu - l10 * mv], [l01, l11, dv - l01 * mu - l11 * mv]]), 0
+    if affine and len(src) >= 3 and _spreads_in_2d(*_singular_values_2d(xx, xy, yy)):
+        det = xx * yy - xy * xy
+        # lin = (a^T a)^-1 a^T b (b ~ a lin), and dst ~ A (src - ms) + md with A = lin^T
+        l00, l01 = (yy * p - xy * r) / det, (yy * q - xy * t) / det
+        l10, l11 = (xx * r - xy * p) / det, (xx * t - xy * q) / det
+        return np.array([[l00, l10, du - l00 * mu - l10 * mv], [l01, l11, dv - l01 * mu - l11 * mv]]), 0
     var = xx + yy
     if len(src) < 2 or var <= 1e-12:
         return None, 2
@@ -443,7 +458,7 @@ class _State:
         if len(ring) >= 3:
             X = np.column_stack([self.uv[ring] - self.uv[s], np.ones(len(ring))])
             sv = np.linalg.svd(X[:, :2] - X[:, :2].mean(axis=0), compute_uv=False)
-            if sv[1] >= 0.35 * sv[0] and sv[1] > 1e-9:
+            if _spreads_in_2d(sv[0], sv[1]):
                 coef, *_ = np.linalg.lstsq(X, w, rcond=None)
                 rms_px = np.sqrt(np.mean((X @ coef - w) ** 2)) * self.px_per_inverse_depth
                 if rms_px <= 0.15 * self.spacing[s]:  # the neighbours lie on one planar patch
@@ -569,10 +584,7 @@ class _State:
         b = (dst - md[:, None]) * w[..., None]
         # affine where >= 3 points spread in 2-D (singular values of the centred source, as _fit_transform)
         cov = np.einsum("sni,snj->sij", a, a)
-        tr, det = cov[:, 0, 0] + cov[:, 1, 1], cov[:, 0, 0] * cov[:, 1, 1] - cov[:, 0, 1] ** 2
-        root = np.sqrt(np.maximum(tr**2 / 4 - det, 0.0))
-        sv0, sv1 = np.sqrt(np.maximum(tr / 2 + root, 0.0)), np.sqrt(np.maximum(tr / 2 - root, 0.0))
-        affine = (k >= 3) & ~((sv1 < 0.35 * sv0) | (sv1 < 1e-9))
+        affine = (k >= 3) & _spreads_in_2d(*_singular_values_2d(cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 1]))
         pred = np.full((len(spots), 2), np.nan)
         if affine.any():
             A = cov[affine]
