@@ -23,7 +23,7 @@ from dataclasses import asdict
 import numpy as np
 
 from slrecon.metrics import DecodeMetrics, decode_metrics
-from slrecon.reconstruct import surface_error_of
+from slrecon.reconstruct import surface_distances, surface_error_of
 
 __all__ = ["decode_scores", "metrics_dict", "rigid_icp", "surface_scores", "MIN_ICP_POINTS"]
 
@@ -76,13 +76,6 @@ def _errors(distances_mm: np.ndarray) -> dict:
             "median_mm": e["median_mm"], "rms_mm": e["rms_mm"]}
 
 
-def _distances(points: np.ndarray, mesh) -> np.ndarray:
-    """(N,) distance (mm) of each point to the mesh."""
-    import trimesh
-
-    return trimesh.proximity.closest_point(mesh, points)[1] if len(points) else np.zeros(0)
-
-
 def surface_scores(points_mm, mesh, *, per_point: bool = False) -> dict:
     """Surface error of points_mm (N, 3) against a trimesh.Trimesh: {"true_pose": {...}, "icp": {...},
     "icp_translation_mm", "icp_rotation_deg"}; each error dict has n, mean_mm, std_mm, max_mm, median_mm,
@@ -90,7 +83,7 @@ def surface_scores(points_mm, mesh, *, per_point: bool = False) -> dict:
     "points": {"xyz_mm": (N, 3) the points as reconstructed, "icp_error_mm": (N,) each one's distance
     to the mesh after ICP (NaN without ICP)} for error maps (the paper's Fig. 6)."""
     p = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
-    out = {"true_pose": _errors(_distances(p, mesh))}
+    out = {"true_pose": _errors(surface_distances(p, mesh))}
     if len(p) < MIN_ICP_POINTS:
         out["icp"] = {**_errors(np.zeros(0)), "n": len(p)}
         out["icp_translation_mm"] = out["icp_rotation_deg"] = float("nan")
@@ -98,7 +91,7 @@ def surface_scores(points_mm, mesh, *, per_point: bool = False) -> dict:
             out["points"] = {"xyz_mm": np.round(p, 4).tolist(), "icp_error_mm": [float("nan")] * len(p)}
         return out
     matrix, moved = rigid_icp(p, mesh)
-    distance_mm = _distances(moved, mesh)
+    distance_mm = surface_distances(moved, mesh)
     out["icp"] = _errors(distance_mm)
     if per_point:
         out["points"] = {"xyz_mm": np.round(p, 4).tolist(), "icp_error_mm": np.round(distance_mm, 5).tolist()}

@@ -39,8 +39,8 @@ from slrecon.io import FrameData, FrameReadError, read_frame, write_dir_atomic
 from slrecon.reference import DEFAULT_PLANE_Z_MM
 
 __all__ = ["ReconstructOptions", "Reconstruction", "SurfaceError", "REJECT_REASONS", "triangulate_spots",
-           "surface_mesh", "ply_text", "points_csv", "surface_error", "surface_error_of", "reconstruct_frame",
-           "write_reconstruction"]
+           "surface_mesh", "ply_text", "points_csv", "surface_distances", "surface_error", "surface_error_of",
+           "reconstruct_frame", "write_reconstruction"]
 
 #: Why a spot gave no point (``Reconstruction.rejected_reason`` values).
 REJECT_REASONS = ("no_fibre", "unknown_fibre", "residual", "behind")
@@ -178,14 +178,19 @@ def points_csv(rec: Reconstruction) -> str:
     return buf.getvalue()
 
 
-def surface_error(points_mm, mesh) -> SurfaceError:
-    """Distances of points_mm (N, 3) to a trimesh.Trimesh (or a mesh file path), mm
+def surface_distances(points_mm, mesh) -> np.ndarray:
+    """(N,) distance mm of each of points_mm (N, 3) to a trimesh.Trimesh (or a mesh file path)
     (trimesh.proximity.closest_point)."""
     import trimesh
 
     m = trimesh.load(mesh, force="mesh") if isinstance(mesh, (str, Path)) else mesh
     p = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
-    return surface_error_of(trimesh.proximity.closest_point(m, p)[1] if len(p) else np.zeros(0))
+    return trimesh.proximity.closest_point(m, p)[1] if len(p) else np.zeros(0)
+
+
+def surface_error(points_mm, mesh) -> SurfaceError:
+    """The statistics of the distances of points_mm (N, 3) to a mesh (``surface_distances``), mm."""
+    return surface_error_of(surface_distances(points_mm, mesh))
 
 
 def surface_error_of(distances_mm) -> SurfaceError:
