@@ -395,13 +395,13 @@ def _robust_lstsq(D: np.ndarray, y: np.ndarray, passes: int = 2) -> np.ndarray:
     return x
 
 
-def spot_halos(image: np.ndarray, labels: np.ndarray, centres_px, *, inner_spacings: float = HALO_INNER_SPACINGS,
-               reach_spacings: float = HALO_REACH_SPACINGS, n_knots: int = 8, n_rounds: int = 2,
-               block_px: int = 4) -> SpotHalos:
+def spot_halos(image: np.ndarray, labels: np.ndarray, centres_px, **model) -> SpotHalos:
     """Separate each spot's own light from its neighbours' halos (subsurface scattering).
 
     image : (H, W, C) float (channel-scaled: the units colours are taken in). labels : (H, W) int
-    segment labels 1..N (0 background). centres_px : (N, 2) (u, v) spot centroids.
+    segment labels 1..N (0 background). centres_px : (N, 2) (u, v) spot centroids. model : the
+    model's options, as ``fit_halos`` takes them (inner_spacings, reach_spacings, n_knots, n_rounds,
+    block_px), with its defaults.
 
     Model: spot k's light in channel c at a distance r >= r0 from its centre is P_kc tau_c(r), with
     P_kc its own light summed over its segment and tau_c a radial crosstalk kernel, one per channel
@@ -427,8 +427,7 @@ def spot_halos(image: np.ndarray, labels: np.ndarray, centres_px, *, inner_spaci
     labels = np.asarray(labels)
     uv = np.asarray(centres_px, dtype=np.float64).reshape(-1, 2)
     sums, area = segment_sums(image, labels, len(uv))
-    return fit_halos(image, labels, uv, sums, area, inner_spacings=inner_spacings, reach_spacings=reach_spacings,
-                     n_knots=n_knots, n_rounds=n_rounds, block_px=block_px)
+    return fit_halos(image, labels, uv, sums, area, **model)
 
 
 def segment_sums(image: np.ndarray, labels: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
