@@ -15,16 +15,27 @@ from libc.stdint cimport int32_t, int64_t
 import numpy as np
 
 
-def halo_pair_sums(const int32_t[:, ::1] labels, const double[:, ::1] uv, const double[::1] knots):
+def _box_rows_cols(box, Py_ssize_t H, Py_ssize_t W):
+    """(row0, row1, col0, col1) of ``box`` clipped to an (H, W) image; None: the whole image."""
+    if box is None:
+        return 0, H, 0, W
+    r0, r1, c0, c1 = box
+    return max(r0, 0), min(r1, H), max(c0, 0), min(c1, W)
+
+
+def halo_pair_sums(const int32_t[:, ::1] labels, const double[:, ::1] uv, const double[::1] knots, box=None):
     """For every pair (segment j, other spot k) within reach R = knots[-1]: the sums over j's pixels
     x of the hat functions of the knots at max(|x - x_k|, r0) (linear interpolation weights).
 
     labels : (H, W) int32, 0 background, 1..N. uv : (N, 2) spot centres (u, v) px. knots : (B + 1,)
-    equally spaced radii px. Returns (j (P,) int64, k (P,) int64, sums (P, B) float64), pairs sorted
-    by k, then j. Each segment's pixels are visited in raster order against the spots within R of
-    the segment's bounding box (found in a grid of R x R cells).
+    equally spaced radii px. box : (row0, row1, col0, col1) holding every labelled pixel (None: the
+    whole image), the only part scanned. Returns (j (P,) int64, k (P,) int64, sums (P, B) float64),
+    pairs sorted by k, then j. Each segment's pixels are visited in raster order against the spots
+    within R of the segment's bounding box (found in a grid of R x R cells).
     """
     cdef Py_ssize_t H = labels.shape[0], W = labels.shape[1], N = uv.shape[0], B = knots.shape[0] - 1
+    cdef Py_ssize_t r0, r1, c0, c1
+    r0, r1, c0, c1 = _box_rows_cols(box, H, W)
     cdef double R = knots[B], k0 = knots[0], step = knots[1] - knots[0], d, x, t, dx, dy
     cdef double R2 = R * R * (1.0 + 1e-9)
     cdef Py_ssize_t i, j, k, b, c, owner, q, n_px = 0, cell, gx, gy, cx, cy, e
@@ -32,8 +43,8 @@ def halo_pair_sums(const int32_t[:, ::1] labels, const double[:, ::1] uv, const 
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, B))
     # labelled pixels grouped by owner (counting sort; raster order within each owner)
     cdef Py_ssize_t[::1] start = np.zeros(N + 1, dtype=np.intp)
-    for j in range(H):
-        for i in range(W):
+    for j in range(r0, r1):
+        for i in range(c0, c1):
             owner = labels[j, i]
             if 0 < owner <= N:
                 start[owner] += 1
@@ -42,8 +53,8 @@ def halo_pair_sums(const int32_t[:, ::1] labels, const double[:, ::1] uv, const 
     n_px = start[N]
     cdef Py_ssize_t[::1] fill = np.asarray(start[:N]).copy()
     cdef int32_t[::1] px_i = np.empty(n_px, dtype=np.int32), px_j = np.empty(n_px, dtype=np.int32)
-    for j in range(H):
-        for i in range(W):
+    for j in range(r0, r1):
+        for i in range(c0, c1):
             owner = labels[j, i]
             if 0 < owner <= N:
                 q = fill[owner - 1]
@@ -540,16 +551,19 @@ def segment_channel_sums(const int32_t[:, ::1] labels, const float[:, :, ::1] im
 
 
 def segment_colour_spread(const int32_t[:, ::1] labels, const float[:, :, ::1] image, const double[::1] scale,
-                          const double[:, ::1] colour):
+                          const double[:, ::1] colour, box=None):
     """Per segment, sum over its pixels x (channels multiplied by ``scale``) of |x - (x . c) c|^2,
     c the segment's unit colour (n, C): the spread of the pixels' colours about the segment's.
-    Returns (n,) float64."""
+    box : (row0, row1, col0, col1) holding every labelled pixel (None: the whole image), the only
+    part scanned. Returns (n,) float64."""
     cdef Py_ssize_t H = labels.shape[0], W = labels.shape[1], C = image.shape[2], n = colour.shape[0], i, j, c, k
+    cdef Py_ssize_t r0, r1, c0, c1
+    r0, r1, c0, c1 = _box_rows_cols(box, H, W)
     cdef double dot, r, acc
     spread = np.zeros(n)
     cdef double[::1] out = spread
-    for j in range(H):
-        for i in range(W):
+    for j in range(r0, r1):
+        for i in range(c0, c1):
             k = labels[j, i] - 1
             if k < 0 or k >= n:
                 continue

@@ -119,12 +119,13 @@ class DecodeResult:
         return self.image * np.asarray(scale, dtype=np.float32)[None, None, :]
 
 
-def _spot_colours(image, labels, sums, scale):
+def _spot_colours(image, labels, sums, scale, box):
     """(colour (n, C), sigma (n,)) of the segments (module docstring), each channel multiplied by
-    ``scale``; sums : (n, C) the segments' unscaled channel sums (Segmentation.channel_sums)."""
+    ``scale``; sums : (n, C) the segments' unscaled channel sums (Segmentation.channel_sums); box :
+    Segmentation.box."""
     scaled = sums * scale[None, :]
     col = colour_vectors(scaled)
-    spread = segment_colour_spread(labels, image, scale, np.ascontiguousarray(col))
+    spread = segment_colour_spread(labels, image, scale, np.ascontiguousarray(col), box)
     norm = np.linalg.norm(scaled, axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         sigma = np.where(norm > 0, np.sqrt(spread) / norm, np.pi / 2)
@@ -219,10 +220,10 @@ def decode_image(image: np.ndarray, reference: ReferencePattern, *, channel_scal
     n = int(keep.sum())
     uv = seg.centroids_px[keep]
     sums, spot_area = seg.channel_sums[keep], area[keep].astype(np.float64)  # of exactly these pixels
-    col, sig = _spot_colours(img, labels, sums, scale)
+    col, sig = _spot_colours(img, labels, sums, scale, seg.box)
     halo_fraction = None
     if halo and n >= 2:  # the halo model is linear in each channel: fitted unscaled, then scaled
-        halos = fit_halos(img, labels, uv, sums, spot_area).scaled(scale)
+        halos = fit_halos(img, labels, uv, sums, spot_area, box=seg.box).scaled(scale)
         col = colour_vectors(halos.own)
         halo_fraction = halos.halo_fraction
         sig = np.minimum(np.hypot(sig, HALO_MODEL_ERROR * halo_fraction), np.pi / 2)

@@ -439,8 +439,11 @@ def segment_sums(image: np.ndarray, labels: np.ndarray, n: int) -> tuple[np.ndar
 
 def fit_halos(image: np.ndarray, labels: np.ndarray, uv: np.ndarray, sums: np.ndarray, area: np.ndarray, *,
               inner_spacings: float = HALO_INNER_SPACINGS, reach_spacings: float = HALO_REACH_SPACINGS,
-              n_knots: int = 8, n_rounds: int = 2, block_px: int = 4) -> SpotHalos:
-    """``spot_halos`` given the segments' sums and areas (``segment_sums``), for a finite image."""
+              n_knots: int = 8, n_rounds: int = 2, block_px: int = 4,
+              box: tuple[int, int, int, int] | None = None) -> SpotHalos:
+    """``spot_halos`` given the segments' sums and areas (``segment_sums``), for a finite image.
+    box : (row0, row1, col0, col1) holding every labelled pixel (``Segmentation.box``; None: the
+    whole image): only that part of ``labels`` is scanned."""
     C = image.shape[2]
     N = len(uv)
     B = n_knots
@@ -466,7 +469,7 @@ def fit_halos(image: np.ndarray, labels: np.ndarray, uv: np.ndarray, sums: np.nd
     # gap design D[c, g, b] = sum_k P_kc phi_b(d_gk) (compiled: slrecon._kernels.gap_design)
     b, t = _hat_weights(dist[keep], knots)
     gap_rows, gap_spot = np.ascontiguousarray(gap_rows, dtype=np.int64), np.ascontiguousarray(gap_spot, dtype=np.int64)
-    pj, pk, Q = _segment_kernel_sums(labels, uv, knots)
+    pj, pk, Q = _segment_kernel_sums(labels, uv, knots, box)
     P = S.copy()
     tau = np.zeros((C, B))
     halo = np.zeros_like(S)
@@ -497,9 +500,9 @@ def _blocks(image, uv, reach_px, block):
                                  float(reach_px), int(block))
 
 
-def _segment_kernel_sums(labels, uv, knots):
+def _segment_kernel_sums(labels, uv, knots, box=None):
     """For every pair (segment j, other spot k) within reach: the sums over j's pixels x of the hat
-    functions at max(|x - x_k|, r0). Returns (j (P,), k (P,), sums (P, B)). labels : 1..N.
-    (Compiled: slrecon._kernels.halo_pair_sums.)"""
+    functions at max(|x - x_k|, r0). Returns (j (P,), k (P,), sums (P, B)). labels : 1..N, all
+    inside ``box`` (row0, row1, col0, col1; None: anywhere). (Compiled: slrecon._kernels.halo_pair_sums.)"""
     return halo_pair_sums(np.ascontiguousarray(labels, dtype=np.int32), np.ascontiguousarray(uv, dtype=np.float64),
-                          np.ascontiguousarray(knots, dtype=np.float64))
+                          np.ascontiguousarray(knots, dtype=np.float64), box)

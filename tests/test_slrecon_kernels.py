@@ -51,6 +51,11 @@ def test_halo_pair_sums_match_the_definition(seed):
     assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
     np.testing.assert_allclose(got[2], want[2], rtol=1e-12, atol=1e-12)
     assert len(got[0]) > 0 and not np.any(got[0] == got[1])  # pairs exist; a spot never pairs with itself
+    # a box holding every labelled pixel (as Segmentation.box gives it) scans less, bit for bit the same
+    rows, cols = np.flatnonzero(labels.any(axis=1)), np.flatnonzero(labels.any(axis=0))
+    box = (rows[0], rows[-1] + 1, cols[0], cols[-1] + 1)
+    for a, b in zip(halo_pair_sums(labels, uv, knots, box), got):
+        assert np.array_equal(a, b)
 
 
 def test_halo_pair_sums_without_segments_or_spots():
@@ -196,6 +201,10 @@ def test_segment_sums_spread_and_block_means_match_numpy():
     scale = rng.uniform(0.5, 2.0, C)
     col = sums * scale / np.linalg.norm(sums * scale, axis=1, keepdims=True)
     spread = segment_colour_spread(labels, image, scale, col)
+    inner = labels.copy()
+    inner[:3], inner[-5:], inner[:, :2], inner[:, -4:] = 0, 0, 0, 0
+    assert np.array_equal(segment_colour_spread(inner, image, scale, col, (3, H - 5, 2, W - 4)),
+                          segment_colour_spread(inner, image, scale, col))  # a box holding every label
     for k in range(n):
         xs = x[lab == k + 1] * scale
         perp = xs - (xs @ col[k])[:, None] * col[k]
