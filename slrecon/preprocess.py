@@ -401,7 +401,7 @@ def spot_halos(image: np.ndarray, labels: np.ndarray, centres_px, **model) -> Sp
     image : (H, W, C) float (channel-scaled: the units colours are taken in). labels : (H, W) int
     segment labels 1..N (0 background). centres_px : (N, 2) (u, v) spot centroids. model : the
     model's options, as ``fit_halos`` takes them (inner_spacings, reach_spacings, n_knots, n_rounds,
-    block_px), with its defaults.
+    block_px, checkerboard), with its defaults.
 
     Model: spot k's light in channel c at a distance r >= r0 from its centre is P_kc tau_c(r), with
     P_kc its own light summed over its segment and tau_c a radial crosstalk kernel, one per channel
@@ -413,7 +413,12 @@ def spot_halos(image: np.ndarray, labels: np.ndarray, centres_px, **model) -> Sp
     fitted by least squares to the gap blocks (nearest spot centre between r0 and R: they receive
     the spots' tails only, so the fit is blind to the cores' shapes, which vary with depth and
     incidence), each fit repeated once without the blocks whose residual exceeds 3 MADs
-    (undetected spots, highlight remains). Rounds alternate: tau from the gaps given P, then
+    (undetected spots, highlight remains). ``checkerboard`` (default): only the gap blocks of one
+    colour of a checkerboard of blocks, half of them, every distance still sampled: 5-7k gap blocks
+    over-determine each channel's ``n_knots`` parameters, and on the heart and bowel suite frames (38,
+    8-band and RGB) half of them give the same identifications and colour angles to the true fibre
+    colours within 0.1 deg at the 90th percentile (5.41 vs 5.51 deg heart 8-band, 36.7 vs 36.8 deg
+    bowel 8-band), for half the fitting time. Rounds alternate: tau from the gaps given P, then
     P = segment sum - halo, starting from P = segment sum; ``n_rounds`` = 2: the iteration has
     settled by then (the colours' angle to the true fibre colours on the heart and bowel suite
     frames with 2 / 3 / 4 rounds: 90th percentile 5.51 / 5.48 / 5.53 deg heart 8-band, 36.8 / 37.1 /
@@ -439,7 +444,7 @@ def segment_sums(image: np.ndarray, labels: np.ndarray, n: int) -> tuple[np.ndar
 
 def fit_halos(image: np.ndarray, labels: np.ndarray, uv: np.ndarray, sums: np.ndarray, area: np.ndarray, *,
               inner_spacings: float = HALO_INNER_SPACINGS, reach_spacings: float = HALO_REACH_SPACINGS,
-              n_knots: int = 8, n_rounds: int = 2, block_px: int = 4,
+              n_knots: int = 8, n_rounds: int = 2, block_px: int = 4, checkerboard: bool = True,
               box: tuple[int, int, int, int] | None = None) -> SpotHalos:
     """``spot_halos`` given the segments' sums and areas (``segment_sums``), for a finite image.
     box : (row0, row1, col0, col1) holding every labelled pixel (``Segmentation.box``; None: the
@@ -459,6 +464,9 @@ def fit_halos(image: np.ndarray, labels: np.ndarray, uv: np.ndarray, sums: np.nd
     far = np.flatnonzero(nearest >= knots[-1])
     background = _medians(np.take(means, far, axis=1)) if far.size >= 4 * B else np.zeros(C)
     is_gap = (nearest >= knots[0]) & (nearest < knots[-1])
+    if checkerboard:  # blocks (row j, column i) with j + i even (``spot_halos``)
+        row, col = np.divmod(np.arange(is_gap.size), image.shape[1] // block_px)
+        is_gap &= (row + col) % 2 == 0
     n_gap = int(is_gap.sum())
     if n_gap < 4 * B:
         return empty

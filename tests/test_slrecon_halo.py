@@ -113,6 +113,20 @@ def test_spot_halos_recovers_each_spots_own_colour_and_the_halo_kernel():
     np.testing.assert_allclose(h.kernel[:, sampled], np.broadcast_to(expected, (3, sampled.sum())), rtol=0.1)
 
 
+def test_checkerboard_half_of_the_gaps_gives_the_same_model():
+    """The default fit uses half the gap blocks (a checkerboard). On the hex scene (2.2k gap blocks,
+    8 knots) the kernels of the two fits agree within 1 % of the kernel's peak (measured 0.2-0.5 %
+    on seeds 0-2) and each spot's own colour within 0.2 deg (measured <= 0.08 deg): the gaps
+    over-determine the kernel, so half of them are as good."""
+    for seed in range(3):
+        image, labels, centres, _, _ = _hex_scene(halo_peak=0.04, noise_sigma=1e-4, seed=seed)
+        half = spot_halos(image, labels, centres)
+        full = spot_halos(image, labels, centres, checkerboard=False)
+        assert abs(half.n_gap_px / full.n_gap_px - 0.5) < 0.02
+        assert np.abs(half.kernel - full.kernel).max() < 0.01 * np.abs(full.kernel).max()
+        assert np.degrees(spectral_angle(half.own, full.own)).max() < 0.2
+
+
 def test_spot_halos_leaves_a_clean_image_alone():
     """No halo: the gaps are dark, so the kernel and the halos are 0 and the own light is the
     segment sum, exactly without noise. With noise (1e-3 of the brightest peak, the dimmest at 0.02)
