@@ -578,24 +578,30 @@ def segment_colour_spread(const int32_t[:, ::1] labels, const float[:, :, ::1] i
     return spread
 
 
-def block_means_and_pairs(const float[:, :, ::1] image, const double[:, ::1] uv, double reach_px, Py_ssize_t block):
+def block_means_and_pairs(const float[:, :, ::1] image, const double[:, ::1] uv, double reach_px, Py_ssize_t block,
+                          bint checkerboard=False):
     """The image in block x block means, and which blocks lie near which spot centres.
 
     image : (H, W, C) float32; uv : (N, 2) centres px; blocks are row-major, the last partial
     row/column dropped, a block's centre at ((i + 0.5) block - 0.5, (j + 0.5) block - 0.5).
+    checkerboard : only the blocks (row j, column i) with j + i even are measured (the image is
+    read half); the others get mean 0, nearest NaN and no pairs.
     Returns (means (C, G) float64 (channel-major), nearest (G,) distance px of each block centre to its nearest spot
     centre (inf outside every spot's window of ceil(reach / block) + 1 blocks), and every pair closer than ``reach_px`` as (block (E,),
     spot (E,), distance (E,)), spot by spot, each spot's blocks in raster order)."""
 
     cdef Py_ssize_t H = image.shape[0], W = image.shape[1], C = image.shape[2], N = uv.shape[0]
-    cdef Py_ssize_t nv = H // block, nu = W // block, i, j, c, bi, bj, k, n_reach, e = 0, g
+    cdef Py_ssize_t nv = H // block, nu = W // block, i, j, c, bi, bj, k, n_reach, e = 0, g, parity = 2 if checkerboard else 1
     cdef double centre = (block - 1) / 2.0, d, u, v, du, dv, inv = 1.0 / (block * block)
     means = np.zeros((C, nv * nu))  # channel-major: the fit selects blocks per channel
     sums = np.zeros(C)
     cdef double[:, ::1] M = means
     cdef double[::1] acc = sums
+    cdef Py_ssize_t first, ii
     for bj in range(nv):
-        for bi in range(nu):
+        first = bj % parity
+        for ii in range((nu - first + parity - 1) // parity):  # (a counter: a variable-step range is Python's)
+            bi = first + ii * parity
             g = bj * nu + bi
             for c in range(C):
                 acc[c] = 0.0
@@ -607,6 +613,8 @@ def block_means_and_pairs(const float[:, :, ::1] image, const double[:, ::1] uv,
                 M[c, g] = acc[c] * inv
     nearest = np.full(nv * nu, INFINITY)
     cdef double[::1] near = nearest
+    if checkerboard:
+        nearest.reshape(nv, nu)[(np.arange(nv)[:, None] + np.arange(nu)[None, :]) % 2 == 1] = np.nan
     n_reach = <Py_ssize_t>ceil(reach_px / block) + 1
     cdef Py_ssize_t cap = max(N * (2 * n_reach + 1) * (2 * n_reach + 1), 1)
     rows = np.empty(cap, dtype=np.int64)
@@ -623,6 +631,8 @@ def block_means_and_pairs(const float[:, :, ::1] image, const double[:, ::1] uv,
         i0 = <Py_ssize_t>floor(u / block)
         for bj in range(max(j0 - n_reach, 0), min(j0 + n_reach + 1, nv)):
             for bi in range(max(i0 - n_reach, 0), min(i0 + n_reach + 1, nu)):
+                if checkerboard and (bi + bj) % 2:
+                    continue
                 du, dv = bi * block + centre - u, bj * block + centre - v
                 d = sqrt(du * du + dv * dv)
                 g = bj * nu + bi

@@ -413,12 +413,13 @@ def spot_halos(image: np.ndarray, labels: np.ndarray, centres_px, **model) -> Sp
     fitted by least squares to the gap blocks (nearest spot centre between r0 and R: they receive
     the spots' tails only, so the fit is blind to the cores' shapes, which vary with depth and
     incidence), each fit repeated once without the blocks whose residual exceeds 3 MADs
-    (undetected spots, highlight remains). ``checkerboard`` (default): only the gap blocks of one
-    colour of a checkerboard of blocks, half of them, every distance still sampled: 5-7k gap blocks
-    over-determine each channel's ``n_knots`` parameters, and on the heart and bowel suite frames (38,
-    8-band and RGB) half of them give the same identifications and colour angles to the true fibre
-    colours within 0.1 deg at the 90th percentile (5.41 vs 5.51 deg heart 8-band, 36.7 vs 36.8 deg
-    bowel 8-band), for half the fitting time. Rounds alternate: tau from the gaps given P, then
+    (undetected spots, highlight remains). ``checkerboard`` (default): the far and the gap blocks
+    are taken from one colour of a checkerboard of blocks only, half of them, every distance still
+    sampled: 5-7k gap blocks over-determine each channel's ``n_knots`` parameters, and tens of
+    thousands of far blocks the background medians; on the heart and bowel suite frames (38, 8-band
+    and RGB) half of them give the same identifications and colour angles to the true fibre colours
+    within 0.1 deg at the 90th percentile (5.41 vs 5.51 deg heart 8-band, 36.7 vs 36.8 deg bowel
+    8-band), for half the reading and fitting time. Rounds alternate: tau from the gaps given P, then
     P = segment sum - halo, starting from P = segment sum; ``n_rounds`` = 2: the iteration has
     settled by then (the colours' angle to the true fibre colours on the heart and bowel suite
     frames with 2 / 3 / 4 rounds: 90th percentile 5.51 / 5.48 / 5.53 deg heart 8-band, 36.8 / 37.1 /
@@ -460,13 +461,10 @@ def fit_halos(image: np.ndarray, labels: np.ndarray, uv: np.ndarray, sums: np.nd
                       kernel=np.zeros((C, B + 1)), spacing_px=spacing, n_gap_px=0)
     if N < 2 or not spacing > 0:
         return empty
-    means, nearest, rows, spots, dist = _blocks(image, uv, knots[-1], block_px)
-    far = np.flatnonzero(nearest >= knots[-1])
+    means, nearest, rows, spots, dist = _blocks(image, uv, knots[-1], block_px, checkerboard)
+    far = np.flatnonzero(nearest >= knots[-1])  # (a block left out has nearest NaN: neither far nor a gap)
     background = _medians(np.take(means, far, axis=1)) if far.size >= 4 * B else np.zeros(C)
     is_gap = (nearest >= knots[0]) & (nearest < knots[-1])
-    if checkerboard:  # blocks (row j, column i) with j + i even (``spot_halos``)
-        row, col = np.divmod(np.arange(is_gap.size), image.shape[1] // block_px)
-        is_gap &= (row + col) % 2 == 0
     n_gap = int(is_gap.sum())
     if n_gap < 4 * B:
         return empty
@@ -499,13 +497,14 @@ def _median_spacing(uv: np.ndarray) -> float:
     return float(np.median(d[:, 1]))
 
 
-def _blocks(image, uv, reach_px, block):
+def _blocks(image, uv, reach_px, block, checkerboard=False):
     """The image in block x block means (C, G) (blocks row-major, the last partial row/column dropped),
     each block's distance to its nearest spot centre (G,) (inf beyond ``reach_px`` + a block), and
     every (block (E,), spot (E,), distance px (E,)) pair closer than ``reach_px``, spot by spot, each
-    spot's blocks in raster order. (Compiled: slrecon._kernels.block_means_and_pairs.)"""
+    spot's blocks in raster order. ``checkerboard``: only the blocks (row j, column i) with j + i
+    even (the others: mean 0, distance NaN, no pairs). (Compiled: slrecon._kernels.block_means_and_pairs.)"""
     return block_means_and_pairs(np.ascontiguousarray(image, dtype=np.float32), np.ascontiguousarray(uv, np.float64),
-                                 float(reach_px), int(block))
+                                 float(reach_px), int(block), bool(checkerboard))
 
 
 def _segment_kernel_sums(labels, uv, knots, box=None):

@@ -114,10 +114,10 @@ def test_spot_halos_recovers_each_spots_own_colour_and_the_halo_kernel():
 
 
 def test_checkerboard_half_of_the_gaps_gives_the_same_model():
-    """The default fit uses half the gap blocks (a checkerboard). On the hex scene (2.2k gap blocks,
-    8 knots) the kernels of the two fits agree within 1 % of the kernel's peak (measured 0.2-0.5 %
-    on seeds 0-2) and each spot's own colour within 0.2 deg (measured <= 0.08 deg): the gaps
-    over-determine the kernel, so half of them are as good."""
+    """The default fit takes its gap and far blocks from half the blocks (a checkerboard). On the
+    hex scene (2.2k gap blocks, 8 knots) the kernels of the two fits agree within 1 % of the
+    kernel's peak (measured 0.2-0.5 % on seeds 0-2) and each spot's own colour within 0.2 deg
+    (measured <= 0.07 deg): the gaps over-determine the kernel, so half of them are as good."""
     for seed in range(3):
         image, labels, centres, _, _ = _hex_scene(halo_peak=0.04, noise_sigma=1e-4, seed=seed)
         half = spot_halos(image, labels, centres)

@@ -223,6 +223,15 @@ def test_segment_sums_spread_and_block_means_match_numpy():
     near_enough = np.isfinite(nearest)
     np.testing.assert_allclose(nearest[near_enough], d.min(axis=0)[near_enough], rtol=1e-12)
     assert np.all(d.min(axis=0)[~near_enough] >= reach)  # blocks left at inf are beyond the reach
+    # checkerboard: the blocks with row + column even exactly as above, the others left out
+    half = block_means_and_pairs(image, uv, reach, block, True)
+    even = (jj + ii) % 2 == 0
+    np.testing.assert_array_equal(half[0][:, even], means[:, even])
+    assert np.all(half[0][:, ~even] == 0) and np.all(np.isnan(half[1][~even]))
+    np.testing.assert_array_equal(half[1][even], nearest[even])
+    in_half = even[rows]
+    for a, b in zip(half[2:], (rows[in_half], spots[in_half], dist[in_half])):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_gap_design_is_the_hat_function_sum():
