@@ -23,7 +23,8 @@ def _box_rows_cols(box, Py_ssize_t H, Py_ssize_t W):
     return max(r0, 0), min(r1, H), max(c0, 0), min(c1, W)
 
 
-def halo_pair_sums(const int32_t[:, ::1] labels, const double[:, ::1] uv, const double[::1] knots, box=None):
+def halo_pair_sums(const int32_t[:, ::1] labels, const double[:, ::1] uv, const double[::1] knots, box=None,
+                   bint checkerboard=False):
     """For every pair (segment j, other spot k) within reach R = knots[-1]: the sums over j's pixels
     x of the hat functions of the knots at max(|x - x_k|, r0) (linear interpolation weights).
 
@@ -36,18 +37,25 @@ def halo_pair_sums(const int32_t[:, ::1] labels, const double[:, ::1] uv, const 
     cdef Py_ssize_t H = labels.shape[0], W = labels.shape[1], N = uv.shape[0], B = knots.shape[0] - 1
     cdef Py_ssize_t r0, r1, c0, c1
     r0, r1, c0, c1 = _box_rows_cols(box, H, W)
-    cdef double R = knots[B], k0 = knots[0], step = knots[1] - knots[0], d, x, t, dx, dy
+    cdef double R = knots[B], k0 = knots[0], step = knots[1] - knots[0], d, x, t, dx, dy, weight
     cdef double R2 = R * R * (1.0 + 1e-9)
     cdef Py_ssize_t i, j, k, b, c, owner, q, n_px = 0, cell, gx, gy, cx, cy, e
     if N == 0 or not R > 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, B))
-    # labelled pixels grouped by owner (counting sort; raster order within each owner)
+    # labelled pixels grouped by owner (counting sort; raster order within each owner); checkerboard:
+    # only those with i + j even (all of a segment that has none), each sum scaled by the segment's
+    # pixels over the ones taken
     cdef Py_ssize_t[::1] start = np.zeros(N + 1, dtype=np.intp)
+    cdef Py_ssize_t[::1] n_all = np.zeros(N + 1, dtype=np.intp)
+    cdef Py_ssize_t[::1] n_even = np.zeros(N + 1, dtype=np.intp)
     for j in range(r0, r1):
         for i in range(c0, c1):
             owner = labels[j, i]
             if 0 < owner <= N:
-                start[owner] += 1
+                n_all[owner] += 1
+                n_even[owner] += (i + j + 1) % 2
+    for k in range(1, N + 1):
+        start[k] = n_even[k] if checkerboard and n_even[k] > 0 else n_all[k]
     for k in range(N):
         start[k + 1] += start[k]
     n_px = start[N]
@@ -57,6 +65,8 @@ def halo_pair_sums(const int32_t[:, ::1] labels, const double[:, ::1] uv, const 
         for i in range(c0, c1):
             owner = labels[j, i]
             if 0 < owner <= N:
+                if checkerboard and (i + j) % 2 and n_even[owner] > 0:
+                    continue
                 q = fill[owner - 1]
                 px_i[q], px_j[q] = i, j
                 fill[owner - 1] += 1
@@ -147,8 +157,9 @@ def halo_pair_sums(const int32_t[:, ::1] labels, const double[:, ::1] uv, const 
                 out_s_arr = np.resize(out_s_arr, (capacity, B))
                 oj, ok_, os_ = out_j_arr, out_k_arr, out_s_arr
             oj[n_out], ok_[n_out] = owner, k
+            weight = <double>n_all[owner + 1] / (q1 - q0)
             for c in range(B):
-                os_[n_out, c] = acc_l[c] + acc_r[c]
+                os_[n_out, c] = (acc_l[c] + acc_r[c]) * weight
             n_out += 1
     pj, pk, ps = out_j_arr[:n_out], out_k_arr[:n_out], out_s_arr[:n_out]
     order = np.lexsort((pj, pk))

@@ -114,17 +114,21 @@ def test_spot_halos_recovers_each_spots_own_colour_and_the_halo_kernel():
 
 
 def test_checkerboard_half_of_the_gaps_gives_the_same_model():
-    """The default fit takes its gap and far blocks from half the blocks (a checkerboard). On the
-    hex scene (2.2k gap blocks, 8 knots) the kernels of the two fits agree within 1 % of the
-    kernel's peak (measured 0.2-0.5 % on seeds 0-2) and each spot's own colour within 0.2 deg
-    (measured <= 0.07 deg): the gaps over-determine the kernel, so half of them are as good."""
+    """The default fit samples half of everything, on a checkerboard: the gap and far blocks, and
+    the segment pixels its halo sums run over (a quadrature of the smooth kernel). On the hex scene
+    (2.2k gap blocks, 8 knots, 12 px segments) the kernels of the two fits agree within 1 % of the
+    kernel's peak (measured 0.2-0.6 % on seeds 0-2) and each spot's own colour within 0.2 deg at
+    the 90th percentile (measured 0.09-0.10 deg; at most 0.28), against their 0.3-0.6 deg from
+    the true colours: the gaps over-determine the kernel, and the quadrature's error is a small
+    part of the model's."""
     for seed in range(3):
-        image, labels, centres, _, _ = _hex_scene(halo_peak=0.04, noise_sigma=1e-4, seed=seed)
+        image, labels, centres, colours, _ = _hex_scene(halo_peak=0.04, noise_sigma=1e-4, seed=seed)
         half = spot_halos(image, labels, centres)
         full = spot_halos(image, labels, centres, checkerboard=False)
         assert abs(half.n_gap_px / full.n_gap_px - 0.5) < 0.02
         assert np.abs(half.kernel - full.kernel).max() < 0.01 * np.abs(full.kernel).max()
-        assert np.degrees(spectral_angle(half.own, full.own)).max() < 0.2
+        shift = np.degrees(spectral_angle(half.own, full.own))
+        assert np.quantile(shift, 0.9) < 0.2 and shift.max() < 0.5
 
 
 def test_spot_halos_leaves_a_clean_image_alone():

@@ -56,6 +56,14 @@ def test_halo_pair_sums_match_the_definition(seed):
     box = (rows[0], rows[-1] + 1, cols[0], cols[-1] + 1)
     for a, b in zip(halo_pair_sums(labels, uv, knots, box), got):
         assert np.array_equal(a, b)
+    # checkerboard: the definition over the pixels with i + j even, scaled by each segment's area
+    # over its even pixels
+    even = labels * ((ii + jj) % 2 == 0)
+    half = halo_pair_sums(labels, uv, knots, box, True)
+    want_j, want_k, want_s = _halo_reference(even, uv, knots)
+    area = np.bincount(labels.ravel(), minlength=N + 1)[1:] / np.bincount(even.ravel(), minlength=N + 1)[1:]
+    assert np.array_equal(half[0], want_j) and np.array_equal(half[1], want_k)
+    np.testing.assert_allclose(half[2], want_s * area[want_j][:, None], rtol=1e-12, atol=1e-12)
 
 
 def test_halo_pair_sums_without_segments_or_spots():
