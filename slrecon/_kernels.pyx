@@ -589,39 +589,69 @@ def segment_colour_spread(const int32_t[:, ::1] labels, const float[:, :, ::1] i
     return spread
 
 
-def block_means_and_pairs(const float[:, :, ::1] image, const double[:, ::1] uv, double reach_px, Py_ssize_t block,
-                          bint checkerboard=False):
-    """The image in block x block means, and which blocks lie near which spot centres.
+def intensity_and_block_means(const float[:, :, ::1] image, Py_ssize_t block, bint checkerboard, bint intensity):
+    """One pass over an (H, W, C) float32 image for its intensity and its block means.
 
-    image : (H, W, C) float32; uv : (N, 2) centres px; blocks are row-major, the last partial
-    row/column dropped, a block's centre at ((i + 0.5) block - 0.5, (j + 0.5) block - 0.5).
-    checkerboard : only the blocks (row j, column i) with j + i even are measured (the image is
-    read half); the others get mean 0, nearest NaN and no pairs.
-    Returns (means (C, G) float64 (channel-major), nearest (G,) distance px of each block centre to its nearest spot
-    centre (inf outside every spot's window of ceil(reach / block) + 1 blocks), and every pair closer than ``reach_px`` as (block (E,),
-    spot (E,), distance (E,)), spot by spot, each spot's blocks in raster order)."""
-
-    cdef Py_ssize_t H = image.shape[0], W = image.shape[1], C = image.shape[2], N = uv.shape[0]
-    cdef Py_ssize_t nv = H // block, nu = W // block, i, j, c, bi, bj, k, n_reach, e = 0, g, parity = 2 if checkerboard else 1
-    cdef double centre = (block - 1) / 2.0, d, u, v, du, dv, inv = 1.0 / (block * block)
-    means = np.zeros((C, nv * nu))  # channel-major: the fit selects blocks per channel
-    sums = np.zeros(C)
-    cdef double[:, ::1] M = means
-    cdef double[::1] acc = sums
-    cdef Py_ssize_t first, ii
-    for bj in range(nv):
+    intensity : also return the channel sum (H, W) float64 of each pixel, added in float32 in
+    channel order (the precision and, for the frames here, the values of a BLAS matrix-vector
+    product). block : > 0: also the block x block means (C, G) float64 (channel-major; blocks
+    row-major, the last partial row/column dropped); checkerboard: only those of the blocks (row j,
+    column i) with j + i even, the others 0. Returns (intensity or None, means or None)."""
+    cdef Py_ssize_t H = image.shape[0], W = image.shape[1], C = image.shape[2], j, i, c, bj, bi, ii, x
+    cdef Py_ssize_t nv = H // block if block > 0 else 0, nu = W // block if block > 0 else 0, first, n_cols
+    cdef Py_ssize_t parity = 2 if checkerboard else 1
+    cdef double inv = 1.0 / (block * block) if block > 0 else 0.0
+    cdef float a
+    cdef const float* row
+    s_arr = np.empty((H, W)) if intensity else None
+    means = np.zeros((C, nv * nu)) if block > 0 else None
+    cdef double[:, ::1] S
+    cdef double[:, ::1] M
+    cdef double[:, ::1] acc
+    if intensity:
+        S = s_arr
+    if block > 0:
+        M = means
+        acc = np.zeros((nu, C))
+    for j in range(H):
+        row = &image[j, 0, 0]
+        if intensity:
+            for i in range(W):
+                a = 0.0
+                for c in range(C):
+                    a += row[i * C + c]
+                S[j, i] = a
+        bj = j // block if block > 0 else nv
+        if bj >= nv:
+            continue
         first = bj % parity
-        for ii in range((nu - first + parity - 1) // parity):  # (a counter: a variable-step range is Python's)
+        n_cols = (nu - first + parity - 1) // parity  # (a counter: a variable-step range is Python's)
+        for ii in range(n_cols):
             bi = first + ii * parity
-            g = bj * nu + bi
-            for c in range(C):
-                acc[c] = 0.0
-            for j in range(bj * block, bj * block + block):
-                for i in range(bi * block, bi * block + block):
-                    for c in range(C):
-                        acc[c] += image[j, i, c]
-            for c in range(C):
-                M[c, g] = acc[c] * inv
+            for i in range(bi * block, bi * block + block):
+                x = i * C
+                for c in range(C):
+                    acc[bi, c] += row[x + c]
+        if j % block == block - 1:  # the block row is complete
+            for ii in range(n_cols):
+                bi = first + ii * parity
+                for c in range(C):
+                    M[c, bj * nu + bi] = acc[bi, c] * inv
+                    acc[bi, c] = 0.0
+    return s_arr, means
+
+
+def block_pairs(const double[:, ::1] uv, double reach_px, Py_ssize_t block, Py_ssize_t nv, Py_ssize_t nu,
+                bint checkerboard=False):
+    """Which blocks of an nv x nu grid of block x block pixel blocks (row-major, a block's centre at
+    ((i + 0.5) block - 0.5, (j + 0.5) block - 0.5)) lie near which spot centres uv (N, 2) px.
+
+    checkerboard : only the blocks (row j, column i) with j + i even (the others: nearest NaN, no pairs).
+    Returns (nearest (G,) distance px of each block centre to its nearest spot centre (inf outside every
+    spot's window of ceil(reach / block) + 1 blocks), and every pair closer than ``reach_px`` as
+    (block (E,), spot (E,), distance (E,)), spot by spot, each spot's blocks in raster order)."""
+    cdef Py_ssize_t N = uv.shape[0], bi, bj, k, n_reach, e = 0, g, j0, i0
+    cdef double centre = (block - 1) / 2.0, d, u, v, du, dv
     nearest = np.full(nv * nu, INFINITY)
     cdef double[::1] near = nearest
     if checkerboard:
@@ -633,7 +663,6 @@ def block_means_and_pairs(const float[:, :, ::1] image, const double[:, ::1] uv,
     dist = np.empty(cap)
     cdef int64_t[::1] R = rows, S = spots
     cdef double[::1] D = dist
-    cdef Py_ssize_t j0, i0
     for k in range(N):
         u, v = uv[k, 0], uv[k, 1]
         if not (isfinite(u) and isfinite(v)):
@@ -652,7 +681,7 @@ def block_means_and_pairs(const float[:, :, ::1] image, const double[:, ::1] uv,
                 if d < reach_px:
                     R[e], S[e], D[e] = g, k, d
                     e += 1
-    return means, nearest, rows[:e].copy(), spots[:e].copy(), dist[:e].copy()
+    return nearest, rows[:e].copy(), spots[:e].copy(), dist[:e].copy()
 
 
 def gap_design(const int64_t[::1] gap, const int64_t[::1] spot, const int64_t[::1] knot, const double[::1] t,

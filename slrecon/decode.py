@@ -62,7 +62,8 @@ from slrecon.identify import STAGES, Identification, IdentifyOptions, identify
 from slrecon.io import FrameData, calibration_from_meta, read_frame, write_dir_atomic
 from slrecon.metrics import DecodeMetrics, DetectionMatch, countable_fibres, decode_metrics
 from slrecon._kernels import segment_colour_spread
-from slrecon.preprocess import _finite, channel_sum, colour_vectors, fit_halos, remove_specular
+from slrecon.preprocess import (_finite, channel_sum, channel_sum_and_block_means, colour_vectors, fit_halos,
+                                 remove_specular, update_block_means)
 from slrecon.reference import DEFAULT_PLANE_Z_MM, ReferencePattern
 from slrecon.segment import segment
 from slrecon.wavelength import WavelengthLUT
@@ -187,15 +188,21 @@ def decode_image(image: np.ndarray, reference: ReferencePattern, *, channel_scal
     timings = {}
     t0 = time.perf_counter()
     img = np.ascontiguousarray(image, dtype=np.float32)
-    s = channel_sum(img)  # the intensity, computed once for every stage
+
+    def read(img):  # the intensity for every stage (and the halo model's block means), in one pass
+        return channel_sum_and_block_means(img) if halo else (channel_sum(img), None)
+
+    s, block_means = read(img)
     if not np.isfinite(s).all():
         img = _finite(img, where="decode_image", intensity=s)
-        s = channel_sum(img)
+        s, block_means = read(img)
     if specular and C >= 3:  # with fewer channels colour cannot tell a highlight from a spot
         img, highlight = remove_specular(img, intensity=s, copy=False)
         if highlight.any():
             s = s.copy()
             s[highlight] = channel_sum(img[highlight][None])[0]
+            if block_means is not None:
+                update_block_means(block_means, img, highlight)
     t1 = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -223,7 +230,7 @@ def decode_image(image: np.ndarray, reference: ReferencePattern, *, channel_scal
     col, sig = _spot_colours(img, labels, sums, scale, seg.box)
     halo_fraction = None
     if halo and n >= 2:  # the halo model is linear in each channel: fitted unscaled, then scaled
-        halos = fit_halos(img, labels, uv, sums, spot_area, box=seg.box).scaled(scale)
+        halos = fit_halos(img, labels, uv, sums, spot_area, box=seg.box, block_means=block_means).scaled(scale)
         col = colour_vectors(halos.own)
         halo_fraction = halos.halo_fraction
         sig = np.minimum(np.hypot(sig, HALO_MODEL_ERROR * halo_fraction), np.pi / 2)

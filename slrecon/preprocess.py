@@ -30,7 +30,8 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from slrecon._kernels import block_means_and_pairs, gap_design, halo_pair_sums, segment_channel_sums
+from slrecon._kernels import (block_pairs, gap_design, halo_pair_sums, intensity_and_block_means,
+                              segment_channel_sums)
 
 __all__ = ["check_image", "remove_specular", "smooth", "colour_vectors", "spectral_angle", "spot_halos", "SpotHalos",
            "segment_sums", "fit_halos",
@@ -65,7 +66,11 @@ def check_image(image, *, name: str = "image") -> np.ndarray:
 def channel_sum(image: np.ndarray) -> np.ndarray:
     """(H, W) float64 sum over the channels of an (H, W, C) float image, in the image's precision.
 
-    One BLAS matrix-vector product: ~7x faster than ``image.sum(axis=2)`` for a few channels."""
+    float32: added in channel order (compiled: slrecon._kernels.intensity_and_block_means, ~1.2x
+    faster than a BLAS matrix-vector product, itself ~7x faster than ``image.sum(axis=2)``, and
+    the same sum on every machine); other dtypes: one BLAS matrix-vector product."""
+    if image.dtype == np.float32:
+        return intensity_and_block_means(np.ascontiguousarray(image), 0, False, True)[0]
     h, w, c = image.shape
     return (image.reshape(-1, c) @ np.ones(c, dtype=image.dtype)).reshape(h, w).astype(np.float64)
 
@@ -302,6 +307,8 @@ def remove_specular(image: np.ndarray, *, threshold: float | None = None, dilati
 #: the crosstalk kernel is fitted on [HALO_INNER_SPACINGS s, HALO_REACH_SPACINGS s].
 HALO_INNER_SPACINGS = 0.45
 HALO_REACH_SPACINGS = 2.0
+#: the halo model's block size, px (``spot_halos``)
+HALO_BLOCK_PX = 4
 
 
 @dataclass(frozen=True, eq=False)
@@ -445,13 +452,44 @@ def segment_sums(image: np.ndarray, labels: np.ndarray, n: int) -> tuple[np.ndar
                                 np.ascontiguousarray(image, dtype=np.float32), int(n))
 
 
+def channel_sum_and_block_means(image: np.ndarray, block_px: int = HALO_BLOCK_PX,
+                                checkerboard: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """``channel_sum(image)`` and the halo model's block means (C, G) of ``fit_halos`` (``block_px``,
+    ``checkerboard``) of an (H, W, C) float32 image in one pass over it (a frame is read from memory
+    once, not twice: ~1.5x faster than the two apart)."""
+    return intensity_and_block_means(np.ascontiguousarray(image, dtype=np.float32), int(block_px), bool(checkerboard),
+                                     True)
+
+
+def update_block_means(means: np.ndarray, image: np.ndarray, changed: np.ndarray, block_px: int = HALO_BLOCK_PX,
+                       checkerboard: bool = True) -> np.ndarray:
+    """``means`` (C, G) (``channel_sum_and_block_means``) with the blocks that hold a ``changed``
+    (H, W) bool pixel of ``image`` measured again (e.g. after ``remove_specular``), in place.
+    Returns ``means``."""
+    rows, cols = np.flatnonzero(changed.any(axis=1)), np.flatnonzero(changed.any(axis=0))
+    nv, nu = image.shape[0] // block_px, image.shape[1] // block_px
+    if rows.size == 0 or rows[0] >= nv * block_px or cols[0] >= nu * block_px:
+        return means
+    j0, j1 = rows[0] // block_px, min(rows[-1] // block_px + 1, nv)
+    i0, i1 = cols[0] // block_px, min(cols[-1] // block_px + 1, nu)
+    if checkerboard and (j0 + i0) % 2:  # start on a measured block: the patch's checkerboard is the image's
+        i0, j0 = (i0 - 1, j0) if i0 > 0 else (i0, j0 - 1)
+    patch = image[j0 * block_px:j1 * block_px, i0 * block_px:i1 * block_px]
+    new = intensity_and_block_means(np.ascontiguousarray(patch, dtype=np.float32), int(block_px), bool(checkerboard),
+                                    False)[1]
+    means.reshape(-1, nv, nu)[:, j0:j1, i0:i1] = new.reshape(-1, j1 - j0, i1 - i0)
+    return means
+
+
 def fit_halos(image: np.ndarray, labels: np.ndarray, uv: np.ndarray, sums: np.ndarray, area: np.ndarray, *,
               inner_spacings: float = HALO_INNER_SPACINGS, reach_spacings: float = HALO_REACH_SPACINGS,
-              n_knots: int = 8, n_rounds: int = 2, block_px: int = 4, checkerboard: bool = True,
-              box: tuple[int, int, int, int] | None = None) -> SpotHalos:
+              n_knots: int = 8, n_rounds: int = 2, block_px: int = HALO_BLOCK_PX, checkerboard: bool = True,
+              box: tuple[int, int, int, int] | None = None, block_means: np.ndarray | None = None) -> SpotHalos:
     """``spot_halos`` given the segments' sums and areas (``segment_sums``), for a finite image.
     box : (row0, row1, col0, col1) holding every labelled pixel (``Segmentation.box``; None: the
-    whole image): only that part of ``labels`` is scanned."""
+    whole image): only that part of ``labels`` is scanned. block_means : the image's block means
+    with these ``block_px`` and ``checkerboard`` when the caller has them
+    (``channel_sum_and_block_means``; None: computed here)."""
     C = image.shape[2]
     N = len(uv)
     B = n_knots
@@ -463,7 +501,12 @@ def fit_halos(image: np.ndarray, labels: np.ndarray, uv: np.ndarray, sums: np.nd
                       kernel=np.zeros((C, B + 1)), spacing_px=spacing, n_gap_px=0)
     if N < 2 or not spacing > 0:
         return empty
-    means, nearest, rows, spots, dist = _blocks(image, uv, knots[-1], block_px, checkerboard)
+    if block_means is None:
+        block_means = intensity_and_block_means(np.ascontiguousarray(image, dtype=np.float32), int(block_px),
+                                                bool(checkerboard), False)[1]
+    means = block_means
+    nearest, rows, spots, dist = block_pairs(np.ascontiguousarray(uv, np.float64), float(knots[-1]), int(block_px),
+                                             image.shape[0] // block_px, image.shape[1] // block_px, bool(checkerboard))
     far = np.flatnonzero(nearest >= knots[-1])  # (a block left out has nearest NaN: neither far nor a gap)
     background = _medians(np.take(means, far, axis=1)) if far.size >= 4 * B else np.zeros(C)
     is_gap = (nearest >= knots[0]) & (nearest < knots[-1])
@@ -497,16 +540,6 @@ def _median_spacing(uv: np.ndarray) -> float:
         return 0.0
     d, _ = cKDTree(uv).query(uv, 2)
     return float(np.median(d[:, 1]))
-
-
-def _blocks(image, uv, reach_px, block, checkerboard=False):
-    """The image in block x block means (C, G) (blocks row-major, the last partial row/column dropped),
-    each block's distance to its nearest spot centre (G,) (inf beyond ``reach_px`` + a block), and
-    every (block (E,), spot (E,), distance px (E,)) pair closer than ``reach_px``, spot by spot, each
-    spot's blocks in raster order. ``checkerboard``: only the blocks (row j, column i) with j + i
-    even (the others: mean 0, distance NaN, no pairs). (Compiled: slrecon._kernels.block_means_and_pairs.)"""
-    return block_means_and_pairs(np.ascontiguousarray(image, dtype=np.float32), np.ascontiguousarray(uv, np.float64),
-                                 float(reach_px), int(block), bool(checkerboard))
 
 
 def _segment_kernel_sums(labels, uv, knots, box=None, checkerboard=False):

@@ -194,7 +194,7 @@ def test_watershed_equals_skimage():
 def test_segment_sums_spread_and_block_means_match_numpy():
     """Per-segment sums and colour spread, block means and block-spot pairs against their numpy
     definitions (sums in float64 of float32 pixels: 1e-12 relative)."""
-    from slrecon._kernels import block_means_and_pairs, segment_channel_sums, segment_colour_spread
+    from slrecon._kernels import block_pairs, intensity_and_block_means, segment_channel_sums, segment_colour_spread
 
     rng = np.random.default_rng(7)
     H, W, C, n = 37, 50, 4, 6
@@ -219,10 +219,16 @@ def test_segment_sums_spread_and_block_means_match_numpy():
         assert spread[k] == pytest.approx(np.sum(perp**2), rel=1e-10)
     block, reach = 4, 9.0
     uv = rng.uniform(0, [W, H], (5, 2))
-    means, nearest, rows, spots, dist = block_means_and_pairs(image, uv, reach, block)
+    s, means = intensity_and_block_means(image, block, False, True)
+    # the intensity: float32 additions in channel order
+    want_s = image[..., 0].copy()
+    for c in range(1, C):
+        want_s += image[..., c]
+    np.testing.assert_array_equal(s, want_s.astype(np.float64))
     nv, nu = H // block, W // block
     want = image[:nv * block, :nu * block].astype(np.float64).reshape(nv, block, nu, block, C).mean(axis=(1, 3))
     np.testing.assert_allclose(means, want.reshape(-1, C).T, rtol=1e-12)
+    nearest, rows, spots, dist = block_pairs(uv, reach, block, nv, nu)
     jj, ii = np.divmod(np.arange(nv * nu), nu)
     d = np.hypot(ii[None] * block + 1.5 - uv[:, :1], jj[None] * block + 1.5 - uv[:, 1:])  # (spots, blocks)
     close = d < reach
@@ -232,14 +238,33 @@ def test_segment_sums_spread_and_block_means_match_numpy():
     np.testing.assert_allclose(nearest[near_enough], d.min(axis=0)[near_enough], rtol=1e-12)
     assert np.all(d.min(axis=0)[~near_enough] >= reach)  # blocks left at inf are beyond the reach
     # checkerboard: the blocks with row + column even exactly as above, the others left out
-    half = block_means_and_pairs(image, uv, reach, block, True)
+    no_s, half_means = intensity_and_block_means(image, block, True, False)
+    half = block_pairs(uv, reach, block, nv, nu, True)
     even = (jj + ii) % 2 == 0
-    np.testing.assert_array_equal(half[0][:, even], means[:, even])
-    assert np.all(half[0][:, ~even] == 0) and np.all(np.isnan(half[1][~even]))
-    np.testing.assert_array_equal(half[1][even], nearest[even])
+    assert no_s is None and intensity_and_block_means(image, 0, False, True)[1] is None
+    np.testing.assert_array_equal(half_means[:, even], means[:, even])
+    assert np.all(half_means[:, ~even] == 0) and np.all(np.isnan(half[0][~even]))
+    np.testing.assert_array_equal(half[0][even], nearest[even])
     in_half = even[rows]
-    for a, b in zip(half[2:], (rows[in_half], spots[in_half], dist[in_half])):
+    for a, b in zip(half[1:], (rows[in_half], spots[in_half], dist[in_half])):
         np.testing.assert_array_equal(a, b)
+
+
+def test_update_block_means_measures_the_changed_blocks_again():
+    """After pixels change (a highlight filled in), patching the blocks they touch equals measuring
+    the whole image again, for either checkerboard parity of the patch's first block."""
+    from slrecon.preprocess import channel_sum_and_block_means, update_block_means
+
+    rng = np.random.default_rng(3)
+    image = rng.random((41, 57, 3)).astype(np.float32)
+    for r0, c0 in ((9, 13), (9, 17), (0, 2), (38, 50)):
+        changed = np.zeros(image.shape[:2], dtype=bool)
+        changed[r0:r0 + 3, c0:c0 + 6] = True
+        _, means = channel_sum_and_block_means(image)
+        edited = image.copy()
+        edited[changed] = rng.random((changed.sum(), 3)).astype(np.float32)
+        patched = update_block_means(means, edited, changed)
+        np.testing.assert_array_equal(patched, channel_sum_and_block_means(edited)[1])
 
 
 def test_gap_design_is_the_hat_function_sum():
