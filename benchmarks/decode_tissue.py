@@ -103,16 +103,17 @@ def agreement(path: Path, fast_px: np.ndarray, ncut_px: np.ndarray) -> dict:
 
 
 def machine_probe_ms(repeats: int = 20) -> float:
-    """The machine's speed now: the fastest of ``repeats`` channel sums (slrecon.preprocess.channel_sum,
-    one BLAS pass) of a 1024 x 768 x 8 float32 frame, ms. On a shared host the decode times move with
-    it (here 2.0 ms quiet, up to ~5 ms loaded); the JSON keeps it before and after the run."""
-    from slrecon.preprocess import channel_sum
-
-    frame = np.random.default_rng(0).random((768, 1024, 8), dtype=np.float32)
+    """The machine's speed now: the fastest of ``repeats`` channel sums of a 1024 x 768 x 8 float32
+    frame by one BLAS matrix-vector product (the decoder's own channel sum is compiled now; the probe
+    stays this fixed operation so that probes of all runs compare), ms. On a shared host the decode
+    times move with it (here 2.0 ms quiet, up to ~5 ms loaded); the JSON keeps it before and after
+    the run."""
+    frame = np.random.default_rng(0).random((768, 1024, 8), dtype=np.float32).reshape(-1, 8)
+    ones = np.ones(8, dtype=np.float32)
     best = np.inf
     for _ in range(repeats):
         t0 = time.perf_counter()
-        channel_sum(frame)
+        (frame @ ones).astype(np.float64)
         best = min(best, time.perf_counter() - t0)
     return 1e3 * best
 
