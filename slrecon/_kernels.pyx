@@ -435,37 +435,37 @@ cdef void _sift_up(Py_ssize_t* heap, Py_ssize_t k, const double* val, const int6
     heap[k] = item
 
 
-def watershed_4(const double[:, ::1] height, const int32_t[:, ::1] markers, const char[:, ::1] mask):
-    """Marker-controlled watershed (flooding from the markers in order of ``height``, lowest
-    first), 4-connected, limited to ``mask``: the algorithm of skimage.segmentation.watershed
-    (a priority queue ordered by (height, age of insertion); a pixel takes the label of the
-    neighbour it is first reached from), which gives the same labels wherever heights do not tie.
-    height : (H, W) float64; markers : (H, W) int32, 0 unlabelled (labelled pixels in the mask are
-    the seeds, pushed in raster order; those outside it are dropped, as skimage does); mask : (H, W)
-    int8 (0/1). Returns (H, W) int32.
+def watershed_4(const double[:, ::1] s, const int32_t[:, ::1] markers, double floor):
+    """Marker-controlled watershed of -s (flooding from the markers in order of decreasing ``s``),
+    4-connected, limited to the mask s > ``floor``: the algorithm of
+    skimage.segmentation.watershed(-s, markers, mask=s > floor) (a priority queue ordered by
+    (height -s, age of insertion); a pixel takes the label of the neighbour it is first reached
+    from), which gives the same labels wherever heights do not tie. s : (H, W) float64; markers :
+    (H, W) int32, 0 unlabelled (labelled pixels in the mask are the seeds, pushed in raster order;
+    those outside it are dropped, as skimage does). Returns (H, W) int32.
 
     The queue is exact but bucketed: entries wait unsorted in buckets of equal height ranges and
     enter a binary heap when the flood reaches their bucket (an entry at or below the current
     bucket enters the heap at once), so the heap stays small; pops come in (height, age) order.
     """
-    cdef Py_ssize_t H = height.shape[0], W = height.shape[1], i, j, d, p, q, e, n_entries = 0, hn = 0, top, b
+    cdef Py_ssize_t H = s.shape[0], W = s.shape[1], i, j, d, p, q, e, n_entries = 0, hn = 0, top, b
     out = np.array(markers, dtype=np.int32, copy=True)
     cdef int32_t[:, ::1] lab = out
     cdef double vmin = INFINITY, vmax = -INFINITY, scale, v
     for j in range(H):
         for i in range(W):
-            if lab[j, i] != 0 and not mask[j, i]:
+            if lab[j, i] != 0 and not s[j, i] > floor:
                 lab[j, i] = 0
-            if mask[j, i]:
+            if s[j, i] > floor:
                 n_entries += 1
-                v = height[j, i]
+                v = -s[j, i]
                 if v < vmin:
                     vmin = v
                 if v > vmax:
                     vmax = v
     if n_entries == 0:
         return out
-    cdef Py_ssize_t nb = max(n_entries // 2, 1)  # ~2 entries a bucket: fastest on a heart frame (5 ms; 8: 6, 32: 7)
+    cdef Py_ssize_t nb = max(2 * n_entries, 1)  # ~0.5 entries a bucket: 4-10 % faster than 2 (bowel frames)
     scale = nb / (vmax - vmin) if vmax > vmin else 0.0
     val_arr = np.empty(n_entries)
     age_arr = np.empty(n_entries, dtype=np.int64)
@@ -477,8 +477,7 @@ def watershed_4(const double[:, ::1] height, const int32_t[:, ::1] markers, cons
     cdef double[::1] val = val_arr
     cdef int64_t[::1] age = age_arr
     cdef Py_ssize_t[::1] idx = idx_arr, col = col_arr, nxt = nxt_arr, heap = heap_arr, head = head_arr
-    cdef const double* hgt = &height[0, 0]
-    cdef const char* msk = &mask[0, 0]
+    cdef const double* sp = &s[0, 0]
     cdef int32_t* lb = &lab[0, 0]
     cdef Py_ssize_t nbr[4]
     cdef Py_ssize_t dcol[4]
@@ -489,7 +488,7 @@ def watershed_4(const double[:, ::1] height, const int32_t[:, ::1] markers, cons
     for j in range(H):
         for i in range(W):
             if lab[j, i] != 0:
-                val[e], age[e], idx[e], col[e] = height[j, i], 0, j * W + i, i
+                val[e], age[e], idx[e], col[e] = -s[j, i], 0, j * W + i, i
                 b = min(max(<Py_ssize_t>((val[e] - vmin) * scale), 0), nb - 1)
                 nxt[e] = head[b]
                 head[b] = e
@@ -523,11 +522,11 @@ def watershed_4(const double[:, ::1] height, const int32_t[:, ::1] markers, cons
         nbr[3] = p + W if p + W < H * W else -1
         for d in range(4):
             q = nbr[d]
-            if q < 0 or lb[q] != 0 or not msk[q]:
+            if q < 0 or lb[q] != 0 or not sp[q] > floor:
                 continue
             clock += 1
             lb[q] = lb[p]
-            val[e], age[e], idx[e], col[e] = hgt[q], clock, q, i + dcol[d]
+            val[e], age[e], idx[e], col[e] = -sp[q], clock, q, i + dcol[d]
             b = min(max(<Py_ssize_t>((val[e] - vmin) * scale), 0), nb - 1)
             if b <= cur:
                 heap[hn] = e

@@ -271,9 +271,9 @@ def find_foreground(image: np.ndarray, *, smooth_sigma: float = 1.0, ksize: int 
     if k == 0:
         _warn(f"{where}: no spots: no regional maximum rises h = {h:.3g} above its surroundings")
         return None
-    markers = markers.astype(np.int32)
+    markers = markers.astype(np.int32, copy=False)
     # Each marker: its plateau's centroid, and the plateau pixel nearest to it (a pixel in the marker).
-    pix = np.flatnonzero(markers)
+    pix = np.flatnonzero(peaks)  # the labelled pixels (a bool scan: faster than of the int32 labels)
     lab = markers.ravel()[pix] - 1
     pr, pc = np.divmod(pix, markers.shape[1])
     count = np.bincount(lab, minlength=k)
@@ -281,7 +281,7 @@ def find_foreground(image: np.ndarray, *, smooth_sigma: float = 1.0, ksize: int 
     order = np.lexsort(((pr - maxima_rc[lab, 0]) ** 2 + (pc - maxima_rc[lab, 1]) ** 2, lab))
     first = order[np.searchsorted(lab[order], np.arange(k))]
     marker_rc = np.stack([pr[first], pc[first]], axis=1).astype(np.int64)
-    basins = watershed_4(-s_c, markers, (s_c > floor).view(np.int8))
+    basins = watershed_4(s_c, markers, floor)  # of -s_c, within s_c > floor
     peak = s_c[marker_rc[:, 0], marker_rc[:, 1]]  # a plateau's pixels are equal (to rounding)
     level = np.concatenate([[np.inf], background + mask_fraction * (peak - background)])
     centroid_level = background + max(CENTROID_FRACTION, mask_fraction) * (peak - background)
@@ -325,7 +325,7 @@ def _finalise(fg: Foreground, labels_crop: np.ndarray, full_shape: tuple[int, in
     v = np.where(flat, plain[:, 1], weighted[:, 2]) / total + r0
     area = count.astype(np.int64)
     labels = np.zeros(full_shape, dtype=np.int32)
-    labels[r0:r1, c0:c1] = np.take(new_id, labels_crop)
+    labels[r0:r1, c0:c1] = labels_crop if n == k else np.take(new_id, labels_crop)  # (n == k: ids unchanged)
     maxima_px = fg.maxima_rc[:, ::-1] + np.array([c0, r0], dtype=np.float64)
     big = area > max(_MAX_SPOT_FRACTION * full_shape[0] * full_shape[1], _MAX_SPOT_PX)
     if big.any():

@@ -186,9 +186,9 @@ def test_watershed_equals_skimage():
         markers = np.zeros((h, w), np.int32)
         k = min(int(rng.integers(1, 6)), h * w)
         markers.flat[rng.choice(h * w, k, replace=False)] = np.arange(1, k + 1)
-        mask = img > np.quantile(img, rng.uniform(0.0, 0.6))
-        ours = watershed_4(-img, markers, mask.view(np.int8))
-        assert np.array_equal(ours, watershed(-img, markers, mask=mask))
+        floor = np.quantile(img, rng.uniform(0.0, 0.6))
+        ours = watershed_4(img, markers, floor)
+        assert np.array_equal(ours, watershed(-img, markers, mask=img > floor))
 
 
 def test_segment_sums_spread_and_block_means_match_numpy():
