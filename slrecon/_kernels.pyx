@@ -309,23 +309,34 @@ def polyline_distance(const double[:, ::1] uv, const double[:, :, ::1] lines, co
     return dist, seg, param
 
 
-def h_maxima_mask(const double[:, :] s, double h, double floor):
+def h_maxima_mask(const double[:, ::1] s, double h, double floor):
     """skimage.morphology.h_maxima(max(s, floor), h), 8-connected, as a bool (H, W) array: the
     reconstruction by dilation of max(s' - h - r, floor) under s' = max(s, floor), r = 2 eps |s'|
-    (skimage's rounding margin), and the pixels where s' - reconstruction >= h."""
+    (skimage's rounding margin), and the pixels where s' - reconstruction >= h. (s' is s itself,
+    not a copy, when s >= floor everywhere, as the decoder's clamped crop is.)"""
     cdef Py_ssize_t H = s.shape[0], W = s.shape[1], i, j
     cdef double v, eps = 2 * np.finfo(np.float64).resolution
-    top = np.empty((H, W))
-    marker = np.empty((H, W))
-    cdef double[:, ::1] t = top, m = marker
+    cdef bint clamped = True
     for j in range(H):
         for i in range(W):
-            v = s[j, i] if s[j, i] > floor else floor
-            t[j, i] = v
+            if not s[j, i] >= floor:
+                clamped = False
+    top = np.asarray(s) if clamped else np.maximum(np.asarray(s), floor)
+    rec = np.empty((H, W))
+    cdef const double[:, ::1] t = top
+    cdef double[:, ::1] m = rec
+    for j in range(H):
+        for i in range(W):
+            v = t[j, i]
             v = v - h - eps * (v if v >= 0 else -v)
             m[j, i] = v if v > floor else floor
-    rec = reconstruct_dilation(marker, top)
-    return (top - rec) >= h
+    _reconstruct_in_place(m, t)
+    out = np.empty((H, W), dtype=np.bool_)
+    cdef char[:, ::1] o = out.view(np.int8)
+    for j in range(H):
+        for i in range(W):
+            o[j, i] = t[j, i] - m[j, i] >= h
+    return out
 
 
 def reconstruct_dilation(const double[:, ::1] marker, const double[:, ::1] mask):
@@ -333,12 +344,17 @@ def reconstruct_dilation(const double[:, ::1] marker, const double[:, ::1] mask)
     8-connected: the limit of J <- min(dilate_3x3(J), mask). Vincent's hybrid algorithm (a raster
     and an anti-raster scan, then a FIFO queue); values are copied, never computed, so the result
     equals the iterated dilation exactly. Returns (H, W) float64."""
-    cdef Py_ssize_t H = marker.shape[0], W = marker.shape[1], i, j, di, dj, ni, nj, head = 0, tail = 0, p, q
     out = np.array(marker, dtype=np.float64, copy=True)
-    cdef double[:, ::1] J = out
+    _reconstruct_in_place(out, mask)
+    return out
+
+
+cdef void _reconstruct_in_place(double[:, ::1] J, const double[:, ::1] mask):
+    """``reconstruct_dilation`` with the marker in J, which becomes the reconstruction."""
+    cdef Py_ssize_t H = J.shape[0], W = J.shape[1], i, j, di, dj, ni, nj, head = 0, tail = 0, p, q
     cdef double v
     if H == 0 or W == 0:
-        return out
+        return
     cdef Py_ssize_t[::1] queue = np.empty(H * W + 1, dtype=np.intp)
     cdef char[:, ::1] queued = np.zeros((H, W), dtype=np.int8)
     # a pixel whose mask is at the marker's minimum can neither rise nor raise a neighbour: skipped
@@ -402,7 +418,6 @@ def reconstruct_dilation(const double[:, ::1] marker, const double[:, ::1] mask)
                         queued[nj, ni] = 1
                         queue[tail] = nj * W + ni
                         tail = (tail + 1) % (H * W + 1)
-    return out
 
 
 cdef inline bint _before(const double* val, const int64_t* age, Py_ssize_t a, Py_ssize_t b) noexcept nogil:

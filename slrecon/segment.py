@@ -163,7 +163,7 @@ def _h_maxima(s: np.ndarray, h: float, floor: float) -> np.ndarray:
     """skimage.morphology.h_maxima(max(s, floor), h) (8-connected): reconstruction by dilation of
     (s - h) under s (compiled: slrecon._kernels.h_maxima_mask), started from max(s - h, floor),
     which gives the same reconstruction wherever a maximum exists."""
-    return h_maxima_mask(s, float(h), float(floor))
+    return h_maxima_mask(np.ascontiguousarray(s, dtype=np.float64), float(h), float(floor))
 
 
 def _noise_sigmas(s: np.ndarray, step: int) -> tuple[float, float]:
