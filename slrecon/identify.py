@@ -141,7 +141,8 @@ def delaunay_neighbours(points, *, max_edge_factor: float | None = 2.5) -> list[
         try:
             t = ok[Delaunay(p[ok]).simplices]  # (T, 3) point indices
             e = np.sort(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [0, 2]]]), axis=1)
-            e = np.unique(e, axis=0)  # each edge once, sorted (a < b)
+            code = np.unique(e[:, 0] * n + e[:, 1])  # each edge once, sorted (a < b) (10x np.unique(axis=0))
+            e = np.stack([code // n, code % n], axis=1)
         except QhullError:
             pass
     if not len(e) and len(ok) >= 2:  # collinear or 2 points: chain along the main axis
