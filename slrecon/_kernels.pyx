@@ -12,6 +12,7 @@ drjit's code generation ("LLVM ERROR: Cannot select"), and slbench renders and d
 """
 from libc.math cimport ceil, fabs, floor, INFINITY, isfinite, sqrt
 from libc.stdint cimport int32_t, int64_t
+from libc.string cimport memchr
 import numpy as np
 
 
@@ -351,11 +352,12 @@ def reconstruct_dilation(const double[:, ::1] marker, const double[:, ::1] mask)
 
 cdef void _reconstruct_in_place(double[:, ::1] J, const double[:, ::1] mask):
     """``reconstruct_dilation`` with the marker in J, which becomes the reconstruction."""
-    cdef Py_ssize_t H = J.shape[0], W = J.shape[1], i, j, di, dj, ni, nj, head = 0, tail = 0, p, q
+    cdef Py_ssize_t H = J.shape[0], W = J.shape[1], i, j, di, dj, ni, nj, head = 0, tail = 0
     cdef double v
     if H == 0 or W == 0:
         return
-    cdef Py_ssize_t[::1] queue = np.empty(H * W + 1, dtype=np.intp)
+    cdef Py_ssize_t cap = H * W + 1
+    cdef Py_ssize_t[::1] qrow = np.empty(cap, dtype=np.intp), qcol = np.empty(cap, dtype=np.intp)
     cdef char[:, ::1] queued = np.zeros((H, W), dtype=np.int8)
     # a pixel whose mask is at the marker's minimum can neither rise nor raise a neighbour: skipped
     # (the floor-clamped background of an SL image, most of its pixels)
@@ -395,13 +397,13 @@ cdef void _reconstruct_in_place(double[:, ::1] J, const double[:, ::1] mask):
                 nj, ni = j - fdj[t], i - fdi[t]
                 if nj < H and 0 <= ni < W and J[nj, ni] < v and J[nj, ni] < mask[nj, ni] and not queued[j, i]:
                     queued[j, i] = 1
-                    queue[tail] = j * W + i
+                    qrow[tail], qcol[tail] = j, i
                     tail += 1
-    # propagation (the queue is circular: a pixel is in it at most once at a time)
+    # propagation (the queue is circular: a pixel is in it at most once at a time; rows and
+    # columns are queued, so that the loop needs no division)
     while head != tail:
-        p = queue[head]
-        head = (head + 1) % (H * W + 1)
-        j, i = p // W, p % W
+        j, i = qrow[head], qcol[head]
+        head = head + 1 if head + 1 < cap else 0
         queued[j, i] = 0
         v = J[j, i]
         for dj in range(-1, 2):
@@ -416,8 +418,8 @@ cdef void _reconstruct_in_place(double[:, ::1] J, const double[:, ::1] mask):
                     J[nj, ni] = v if v < mask[nj, ni] else mask[nj, ni]
                     if not queued[nj, ni]:
                         queued[nj, ni] = 1
-                        queue[tail] = nj * W + ni
-                        tail = (tail + 1) % (H * W + 1)
+                        qrow[tail], qcol[tail] = nj, ni
+                        tail = tail + 1 if tail + 1 < cap else 0
 
 
 cdef inline bint _before(const double* val, const int64_t* age, Py_ssize_t a, Py_ssize_t b) noexcept nogil:
@@ -753,20 +755,30 @@ def segment_measures(const int32_t[:, ::1] labels, const double[:, :] s, const d
     return count, intensity, weighted, plain, channels
 
 
-cdef Py_ssize_t _flood8(const char[:, ::1] allowed, char[:, ::1] mark, Py_ssize_t[::1] queue,
+cdef Py_ssize_t _flood8(const char[:, ::1] allowed, char[:, ::1] mark, Py_ssize_t[::1] queue, Py_ssize_t[::1] cols,
                         Py_ssize_t tail) noexcept:
-    """8-connected flood fill: queue[:tail] holds marked start pixels (flat indices); every allowed,
-    unmarked pixel connected to them is marked and appended. Returns the queue's new length."""
-    cdef Py_ssize_t H = allowed.shape[0], W = allowed.shape[1], head = 0, p, j, i, nj, ni
+    """8-connected flood fill: queue[:tail] holds marked start pixels (flat indices; cols[:tail]
+    their columns, so that the loop needs no division); every allowed, unmarked pixel connected to
+    them is marked and appended. Returns the queue's new length."""
+    cdef Py_ssize_t H = allowed.shape[0], W = allowed.shape[1], head = 0, p, i, q, t, dj, di, n = H * W
+    cdef const char* a = &allowed[0, 0]
+    cdef char* m = &mark[0, 0]
+    cdef Py_ssize_t rows[3]
+    rows[:] = [-W, 0, W]
     while head < tail:
-        p = queue[head]
+        p, i = queue[head], cols[head]
         head += 1
-        j, i = p // W, p % W
-        for nj in range(max(j - 1, 0), min(j + 2, H)):
-            for ni in range(max(i - 1, 0), min(i + 2, W)):
-                if allowed[nj, ni] and not mark[nj, ni]:
-                    mark[nj, ni] = 1
-                    queue[tail] = nj * W + ni
+        for t in range(3):  # the rows above, at and below, each from left to right
+            dj = rows[t]
+            if p + dj < 0 or p + dj >= n:
+                continue
+            for di in range(-1, 2):
+                if (di < 0 and i == 0) or (di > 0 and i == W - 1):
+                    continue
+                q = p + dj + di
+                if a[q] and not m[q]:
+                    m[q] = 1
+                    queue[tail], cols[tail] = q, i + di
                     tail += 1
     return tail
 
@@ -784,20 +796,34 @@ def regions_rising_to(const double[:, ::1] s, double floor, double level):
     above = np.asarray(s) > floor
     cdef char[:, ::1] allowed = above.view(np.int8)
     cdef Py_ssize_t[::1] queue = np.empty(H * W, dtype=np.intp)
+    cdef Py_ssize_t[::1] cols = np.empty(H * W, dtype=np.intp)
+    cdef const char* row
+    cdef const char* hit
+    cdef const double* sp = &s[0, 0]
+    cdef char* kp = &keep[0, 0]
     for j in range(H):
-        for i in range(W):
-            if seen[j, i] or not allowed[j, i]:
-                continue
-            seen[j, i] = 1
-            queue[0] = j * W + i
-            tail = _flood8(allowed, seen, queue, 1)
-            top = -INFINITY
-            for q in range(tail):
-                if s[queue[q] // W, queue[q] % W] > top:
-                    top = s[queue[q] // W, queue[q] % W]
-            if top >= level:
-                for q in range(tail):
-                    keep[queue[q] // W, queue[q] % W] = 1
+        row = &allowed[j, 0]
+        i = 0
+        while i < W:
+            # the next pixel above the floor (memchr: most of a frame is background), then the rest
+            # of its run, which is one region (horizontal neighbours are 8-connected)
+            hit = <const char*>memchr(row + i, 1, W - i)
+            if hit == NULL:
+                break
+            i = hit - row
+            if not seen[j, i]:
+                seen[j, i] = 1
+                queue[0], cols[0] = j * W + i, i
+                tail = _flood8(allowed, seen, queue, cols, 1)
+                top = -INFINITY
+                for q in range(tail):  # (flat indices: no division)
+                    if sp[queue[q]] > top:
+                        top = sp[queue[q]]
+                if top >= level:
+                    for q in range(tail):
+                        kp[queue[q]] = 1
+            while i < W and row[i]:
+                i += 1
     return out
 
 
@@ -817,13 +843,14 @@ def spot_mask(const double[:, ::1] s, int32_t[:, ::1] basins, const double[::1] 
             if 0 < b <= K and s[j, i] >= level[b - 1]:
                 ins[j, i] = 1
     cdef Py_ssize_t[::1] queue = np.empty(max(H * W, 1), dtype=np.intp)
+    cdef Py_ssize_t[::1] cols = np.empty(max(H * W, 1), dtype=np.intp)
     for m in range(seeds.shape[0]):
         j, i = seeds[m, 0], seeds[m, 1]
         if 0 <= j < H and 0 <= i < W and ins[j, i] and not keep[j, i]:
             keep[j, i] = 1
-            queue[tail] = j * W + i
+            queue[tail], cols[tail] = j * W + i, i
             tail += 1
-    _flood8(ins, keep, queue, tail)
+    _flood8(ins, keep, queue, cols, tail)
     for j in range(H):
         for i in range(W):
             if not keep[j, i]:
