@@ -178,7 +178,7 @@ def stack_alignment(const int64_t[:, ::1] a, const int64_t[:, ::1] b, const doub
     lowest total over shifts (the first shift on ties), (P,) matches below the cap on that path).
     Pairs with an empty stack: cost cap / 2 x the longer stack, support 0.
     """
-    cdef Py_ssize_t P = a.shape[0], M = a.shape[1], p, s, i, j, plen, qlen
+    cdef Py_ssize_t P = a.shape[0], M = a.shape[1], p, s, i, j, k, plen, qlen
     cdef int64_t good, g_best
     cdef double gap = cap / 2.0, best, cand, c, total_best
     cdef double[:, ::1] D = np.empty((M + 1, M + 1))
@@ -203,8 +203,13 @@ def stack_alignment(const int64_t[:, ::1] a, const int64_t[:, ::1] b, const doub
         total_best = INFINITY
         g_best = 0
         for s in range(qlen):
+            k = s  # (j + s) mod qlen, counted: no division
             for j in range(M):
-                bs[j] = b[p, (j + s) % qlen] if j < qlen else -1
+                if j < qlen:
+                    bs[j] = b[p, k]
+                    k = k + 1 if k + 1 < qlen else 0
+                else:
+                    bs[j] = -1
             D[0, 0] = 0.0
             G[0, 0] = 0
             for i in range(M + 1):
