@@ -427,12 +427,13 @@ cdef void _reconstruct_in_place(double[:, ::1] J, const double[:, ::1] mask):
                         tail = tail + 1 if tail + 1 < cap else 0
 
 
-cdef inline bint _before(const double* val, const int64_t* age, Py_ssize_t a, Py_ssize_t b) noexcept nogil:
+cdef inline bint _before(const double* val, const int32_t* age, int32_t a, int32_t b) noexcept nogil:
     return val[a] < val[b] or (val[a] == val[b] and age[a] < age[b])
 
 
-cdef void _sift_down(Py_ssize_t* heap, Py_ssize_t n, Py_ssize_t k, const double* val, const int64_t* age) noexcept nogil:
-    cdef Py_ssize_t item = heap[k], child
+cdef void _sift_down(int32_t* heap, Py_ssize_t n, Py_ssize_t k, const double* val, const int32_t* age) noexcept nogil:
+    cdef int32_t item = heap[k]
+    cdef Py_ssize_t child
     while True:
         child = 2 * k + 1
         if child >= n:
@@ -446,8 +447,9 @@ cdef void _sift_down(Py_ssize_t* heap, Py_ssize_t n, Py_ssize_t k, const double*
     heap[k] = item
 
 
-cdef void _sift_up(Py_ssize_t* heap, Py_ssize_t k, const double* val, const int64_t* age) noexcept nogil:
-    cdef Py_ssize_t item = heap[k], parent
+cdef void _sift_up(int32_t* heap, Py_ssize_t k, const double* val, const int32_t* age) noexcept nogil:
+    cdef int32_t item = heap[k]
+    cdef Py_ssize_t parent
     while k > 0:
         parent = (k - 1) // 2
         if not _before(val, age, item, heap[parent]):
@@ -487,24 +489,26 @@ def watershed_4(const double[:, ::1] s, const int32_t[:, ::1] markers, double fl
                     vmax = v
     if n_entries == 0:
         return out
+    if H * W >= 2**30:  # the queue's int32 indices (7 % faster than 64-bit ones on a bowel frame)
+        raise ValueError(f"watershed_4: at most 2^30 pixels, got {H} x {W}")
     cdef Py_ssize_t nb = max(2 * n_entries, 1)  # ~0.5 entries a bucket: 4-10 % faster than 2 (bowel frames)
     scale = nb / (vmax - vmin) if vmax > vmin else 0.0
     val_arr = np.empty(n_entries)
-    age_arr = np.empty(n_entries, dtype=np.int64)
-    idx_arr = np.empty(n_entries, dtype=np.intp)
-    col_arr = np.empty(n_entries, dtype=np.intp)
-    nxt_arr = np.empty(n_entries, dtype=np.intp)
-    heap_arr = np.empty(n_entries, dtype=np.intp)
-    head_arr = np.full(nb, -1, dtype=np.intp)
+    age_arr = np.empty(n_entries, dtype=np.int32)
+    idx_arr = np.empty(n_entries, dtype=np.int32)
+    col_arr = np.empty(n_entries, dtype=np.int32)
+    nxt_arr = np.empty(n_entries, dtype=np.int32)
+    heap_arr = np.empty(n_entries, dtype=np.int32)
+    head_arr = np.full(nb, -1, dtype=np.int32)
     cdef double[::1] val = val_arr
-    cdef int64_t[::1] age = age_arr
-    cdef Py_ssize_t[::1] idx = idx_arr, col = col_arr, nxt = nxt_arr, heap = heap_arr, head = head_arr
+    cdef int32_t[::1] age = age_arr
+    cdef int32_t[::1] idx = idx_arr, col = col_arr, nxt = nxt_arr, heap = heap_arr, head = head_arr
     cdef const double* sp = &s[0, 0]
     cdef int32_t* lb = &lab[0, 0]
     cdef Py_ssize_t nbr[4]
     cdef Py_ssize_t dcol[4]
     dcol[:] = [0, -1, 1, 0]
-    cdef int64_t clock = 0
+    cdef int32_t clock = 0
     cdef Py_ssize_t cur = -1
     e = 0  # the pool: every mask pixel enters at most once (the seeds first, age 0, raster order)
     for j in range(H):
