@@ -867,20 +867,6 @@ def spot_mask(const double[:, ::1] s, int32_t[:, ::1] basins, const double[::1] 
     return out
 
 
-def clipped_at_zero(const double[:, ::1] s):
-    """(max(s, 0) (H, W) float64 (a new array), whether every value of s is finite), in one pass."""
-    cdef Py_ssize_t H = s.shape[0], W = s.shape[1], i, j
-    cdef double v, check = 0.0
-    out = np.empty((H, W))
-    cdef double[:, ::1] o = out
-    for j in range(H):
-        for i in range(W):
-            v = s[j, i]
-            check += v - v  # 0 for a finite value, NaN for inf or NaN (and then for good)
-            o[j, i] = v if v > 0.0 else 0.0
-    return out, check == 0.0
-
-
 def row_differences(const double[:, ::1] s, Py_ssize_t step):
     """The non-zero |s(j, i + 1) - s(j, i)| for every ``step``-th row j and column i, of s and of
     max(s, 0), in one pass. Returns (positive differences of s, of max(s, 0), the number of

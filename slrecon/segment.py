@@ -60,8 +60,8 @@ import scipy.sparse as sp
 from scipy import ndimage as ndi
 from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import splu
-from slrecon._kernels import (clipped_at_zero, h_maxima_mask, regions_rising_to, row_differences, segment_measures,
-                              spot_mask, watershed_4)
+from slrecon._kernels import (h_maxima_mask, regions_rising_to, row_differences, segment_measures, spot_mask,
+                              watershed_4)
 from slrecon.preprocess import _blur, _finite, _medians, channel_sum, check_image, colour_vectors
 
 __all__ = ["Segmentation", "SegmentationWarning", "SEGMENT_METHODS", "segment", "segment_ncut",
@@ -226,17 +226,14 @@ def find_foreground(image: np.ndarray, *, smooth_sigma: float = 1.0, ksize: int 
     height, width = img.shape[:2]
     if intensity is not None and intensity.shape != (height, width):
         raise ValueError(f"{where}: intensity has shape {intensity.shape}, the image {image.shape}")
-    s_raw = channel_sum(img) if intensity is None else np.ascontiguousarray(intensity, dtype=np.float64)
-    # max(s, 0) (a new array: the caller's intensity is not modified) and the finiteness test in one
-    # pass (a NaN/inf in any channel makes the sum non-finite)
-    s_full, finite = clipped_at_zero(s_raw)
-    if not finite:
+    s_raw = channel_sum(img) if intensity is None else np.asarray(intensity, dtype=np.float64)
+    if not np.isfinite(s_raw).all():  # a NaN/inf in any channel makes the sum non-finite: cheap test
         img = _finite(img, where=where)
         s_raw = channel_sum(img)
-        s_full = np.maximum(s_raw, 0.0)
     step = max(1, int(np.sqrt(s_raw.size / 65536)))  # a ~64k-pixel subsample is plenty for medians
     gain = _smoothing_gain(smooth_sigma, ksize)
     noise, noise_clipped = (x * gain for x in _noise_sigmas(s_raw, step))  # of s, and of s clipped at 0
+    s_full = np.maximum(s_raw, 0.0)  # a new array: the caller's intensity is not modified
     s_sm = _blur(s_full, smooth_sigma, ksize) if smooth_sigma > 0 else s_full.copy()
     sub = s_sm[::step, ::step].ravel()
     background = float(_medians(sub))

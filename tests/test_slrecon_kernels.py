@@ -359,16 +359,3 @@ def test_row_differences_are_numpys():
     dc = np.abs(c[::3, 1::3] - c[::3, 0:-1:3]).ravel()
     assert n == d.size
     assert np.array_equal(pos, d[d > 0]) and np.array_equal(pos_clipped, dc[dc > 0])
-
-
-def test_clipped_at_zero_reports_non_finite_values():
-    """max(s, 0) as numpy gives it, and the finiteness flag of np.isfinite(s).all()."""
-    from slrecon._kernels import clipped_at_zero
-
-    s = np.random.default_rng(4).standard_normal((9, 11))
-    out, finite = clipped_at_zero(s)
-    assert finite and np.array_equal(out, np.maximum(s, 0.0)) and out is not s
-    for bad in (np.nan, np.inf, -np.inf):
-        t = s.copy()
-        t[4, 7] = bad
-        assert clipped_at_zero(t)[1] is False
