@@ -134,12 +134,17 @@ class WavelengthLUT:
         rows = np.flatnonzero(valid)
         for start in range(0, rows.size, chunk):
             idx = rows[start:start + chunk]
-            cos = np.clip(u[idx] @ self.vectors.T, -1.0, 1.0)  # (n, M)
+            # (n, M) cosines, meant clipped to [-1, 1] (rounding can put a product of unit vectors
+            # just outside); only the rows that reach past 1 are clipped whole (their argmax is the
+            # first entry at 1), the rest is clipped where it is used
+            cos = u[idx] @ self.vectors.T
             n = np.arange(idx.size)
             j = np.argmax(cos, axis=1)
-            c0 = cos[n, j]
-            cm = cos[n, np.maximum(j - 1, 0)]
-            cp = cos[n, np.minimum(j + 1, m - 1)]
+            over = (cos[n, j] > 1.0) | (cos[n, j] <= -1.0)
+            if over.any():
+                cos[over] = np.clip(cos[over], -1.0, 1.0)
+                j[over] = np.argmax(cos[over], axis=1)
+            c0, cm, cp = (np.clip(cos[n, k], -1.0, 1.0) for k in (j, np.maximum(j - 1, 0), np.minimum(j + 1, m - 1)))
             curv = cm - 2.0 * c0 + cp
             inner = (j > 0) & (j < m - 1) & (curv < 0)
             with np.errstate(invalid="ignore", divide="ignore"):
@@ -147,7 +152,9 @@ class WavelengthLUT:
             wl[idx] = grid[j] + np.clip(delta, -0.5, 0.5) * self.step_nm
             theta_min = np.arccos(c0)
             sigma = np.hypot(noise, theta_min)
-            inside = cos >= np.cos(np.minimum(theta_min + sigma, np.pi))[:, None]
+            level = np.cos(np.minimum(theta_min + sigma, np.pi))
+            inside = cos >= level[:, None]  # = clip(cos) >= level, but where level is -1: every entry
+            inside[level <= -1.0] = True
             first = np.argmax(inside, axis=1)
             last = m - 1 - np.argmax(inside[:, ::-1], axis=1)
             unc[idx] = 0.5 * (grid[last] - grid[first])
