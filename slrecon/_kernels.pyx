@@ -10,7 +10,7 @@ say so (tests/test_slrecon_kernels.py checks each against a plain-Python referen
 Not numba: loading llvmlite's LLVM into a process that runs Mitsuba's LLVM backend (drjit) breaks
 drjit's code generation ("LLVM ERROR: Cannot select"), and slbench renders and decodes in one process.
 """
-from libc.math cimport ceil, fabs, floor, INFINITY, isfinite, sqrt
+from libc.math cimport ceil, fabs, floor, INFINITY, isfinite, NAN, sqrt
 from libc.stdint cimport int32_t, int64_t
 from libc.string cimport memchr
 import numpy as np
@@ -675,12 +675,14 @@ def block_pairs(const double[:, ::1] uv, double reach_px, Py_ssize_t block, Py_s
     Returns (nearest (G,) distance px of each block centre to its nearest spot centre (inf outside every
     spot's window of ceil(reach / block) + 1 blocks), and every pair closer than ``reach_px`` as
     (block (E,), spot (E,), distance (E,)), spot by spot, each spot's blocks in raster order)."""
-    cdef Py_ssize_t N = uv.shape[0], bi, bj, k, n_reach, e = 0, g, j0, i0
+    cdef Py_ssize_t N = uv.shape[0], bi, bj, k, n_reach, e = 0, g, j0, i0, i_lo, i_hi, ii
+    cdef Py_ssize_t step = 2 if checkerboard else 1
     cdef double centre = (block - 1) / 2.0, d, u, v, du, dv
-    nearest = np.full(nv * nu, INFINITY)
+    nearest = np.empty(nv * nu)
     cdef double[::1] near = nearest
-    if checkerboard:
-        nearest.reshape(nv, nu)[(np.arange(nv)[:, None] + np.arange(nu)[None, :]) % 2 == 1] = np.nan
+    for bj in range(nv):
+        for bi in range(nu):
+            near[bj * nu + bi] = NAN if checkerboard and (bi + bj) % 2 else INFINITY
     n_reach = <Py_ssize_t>ceil(reach_px / block) + 1
     cdef Py_ssize_t cap = max(N * (2 * n_reach + 1) * (2 * n_reach + 1), 1)
     rows = np.empty(cap, dtype=np.int64)
@@ -695,9 +697,11 @@ def block_pairs(const double[:, ::1] uv, double reach_px, Py_ssize_t block, Py_s
         j0 = <Py_ssize_t>floor(v / block)
         i0 = <Py_ssize_t>floor(u / block)
         for bj in range(max(j0 - n_reach, 0), min(j0 + n_reach + 1, nv)):
-            for bi in range(max(i0 - n_reach, 0), min(i0 + n_reach + 1, nu)):
-                if checkerboard and (bi + bj) % 2:
-                    continue
+            i_lo, i_hi = max(i0 - n_reach, 0), min(i0 + n_reach + 1, nu)
+            if checkerboard and (i_lo + bj) % 2:
+                i_lo += 1  # the first block of the row's colour
+            for ii in range((i_hi - i_lo + step - 1) // step):  # (a counter: a variable-step range is Python's)
+                bi = i_lo + ii * step
                 du, dv = bi * block + centre - u, bj * block + centre - v
                 d = sqrt(du * du + dv * dv)
                 g = bj * nu + bi

@@ -359,17 +359,22 @@ def _hat_weights(d: np.ndarray, knots: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return b, x - b
 
 
-def _medians(a: np.ndarray) -> np.ndarray:
+def _medians(a: np.ndarray, *, overwrite: bool = False) -> np.ndarray:
     """``np.median(a, axis=-1)`` of a finite (..., n) array, n >= 1, by one partition at the lower
     middle (np.median's two-rank partition costs ~5x as much); the mean of the two middle values
     for even n, as numpy computes it. Row by row: np.partition along an axis of a few long rows
-    takes ~1.8x the time of partitioning each (8 x 34k: 1.7 vs 1.0 ms)."""
+    takes ~1.8x the time of partitioning each (8 x 34k: 1.7 vs 1.0 ms). overwrite : partition a
+    C-contiguous ``a`` in place (its values are kept, their order not), as np.median's
+    overwrite_input."""
     n = a.shape[-1]
     lo = (n - 1) // 2
+    in_place = overwrite and a.flags.c_contiguous and a.flags.writeable
     rows = a.reshape(-1, n)
     out = np.empty(len(rows))
     for i, row in enumerate(rows):
-        part = np.partition(row, lo)
+        if in_place:
+            row.partition(lo)
+        part = row if in_place else np.partition(row, lo)
         out[i] = part[lo] if n % 2 else (part[lo] + part[lo + 1:].min()) / 2.0
     return out.reshape(a.shape[:-1])
 
@@ -508,7 +513,7 @@ def fit_halos(image: np.ndarray, labels: np.ndarray, uv: np.ndarray, sums: np.nd
     nearest, rows, spots, dist = block_pairs(np.ascontiguousarray(uv, np.float64), float(knots[-1]), int(block_px),
                                              image.shape[0] // block_px, image.shape[1] // block_px, bool(checkerboard))
     far = np.flatnonzero(nearest >= knots[-1])  # (a block left out has nearest NaN: neither far nor a gap)
-    background = _medians(np.take(means, far, axis=1)) if far.size >= 4 * B else np.zeros(C)
+    background = _medians(np.take(means, far, axis=1), overwrite=True) if far.size >= 4 * B else np.zeros(C)
     is_gap = (nearest >= knots[0]) & (nearest < knots[-1])
     n_gap = int(is_gap.sum())
     if n_gap < 4 * B:

@@ -235,10 +235,10 @@ def find_foreground(image: np.ndarray, *, smooth_sigma: float = 1.0, ksize: int 
     noise, noise_clipped = (x * gain for x in _noise_sigmas(s_raw, step))  # of s, and of s clipped at 0
     s_full = np.maximum(s_raw, 0.0)  # a new array: the caller's intensity is not modified
     s_sm = _blur(s_full, smooth_sigma, ksize) if smooth_sigma > 0 else s_full.copy()
-    sub = s_sm[::step, ::step].ravel()
-    background = float(_medians(sub))
+    sub = s_sm[::step, ::step].flatten()  # a copy: reordered by the median in place (order does not matter)
+    background = float(_medians(sub, overwrite=True))
     if real_noise_k is not None:
-        real = 1.4826 * float(_medians(np.abs(sub - background)))
+        real = 1.4826 * float(_medians(np.abs(sub - background), overwrite=True))
         if noise_clipped > 0 and np.isfinite(real):
             noise_k = max(noise_k, real_noise_k * real / noise_clipped)
     top = float(s_sm.max())

@@ -204,6 +204,13 @@ def test_fast_percentile_and_medians_equal_numpys():
         assert _medians(a) == np.median(a) and _medians(a).shape == ()
         cube = rng.normal(size=(2, 3, n))
         assert np.array_equal(_medians(cube), np.median(cube, axis=-1))
+        scratch = rows.copy()  # in place: the same medians, the rows' values kept (reordered)
+        assert np.array_equal(_medians(scratch, overwrite=True), np.median(rows, axis=-1))
+        assert np.array_equal(np.sort(scratch, axis=-1), np.sort(rows, axis=-1))
+        view = rows[:, ::2]  # not contiguous: partitioned in a copy, the input left alone
+        before = view.copy()
+        assert np.array_equal(_medians(view, overwrite=True), np.median(before, axis=-1))
+        assert np.array_equal(view, before)
         for q in (99.0, 99.9, 100.0):  # the highlight threshold and the pixels above it
             for values in (a, np.sort(a)):  # sorted: the subsample's bound is systematically off
                 t, idx = _top_percentile(values, q)
