@@ -111,15 +111,15 @@ def _lerp(below: float, above: float, t: float) -> float:
 
 def _top_percentile(a: np.ndarray, q: float) -> tuple[float, np.ndarray]:
     """(``np.percentile(a, q)``, flat indices of the values >= it) for a high q: only the values
-    above a bound from a 1-in-16 subsample are partitioned (the bound leaves >= 4x the needed
+    above a bound from a 1-in-64 subsample are partitioned (the bound leaves >= 4x the needed
     share above it; when it does not, the whole array is). Exact."""
     flat = np.ravel(a)
     n = flat.size
     index = q / 100.0 * (n - 1)
     lo = min(int(np.floor(index)), n - 1)
     need = n - lo  # values at ranks >= lo
-    sub = flat[::16]
-    r = max(sub.size - 1 - 4 * (need // 16 + 1) - 8, 0)
+    sub = flat[::64]
+    r = max(sub.size - 1 - 4 * (need // 64 + 1) - 8, 0)
     cand = np.flatnonzero(flat >= np.partition(sub, r)[r]) if sub.size else np.zeros(0, np.int64)
     if cand.size < need:  # the bound was too high: everything below it is ranked as well
         threshold = _percentile(flat, q)
