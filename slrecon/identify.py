@@ -420,17 +420,16 @@ class _State:
         """Identified spots to register s against: its identified Delaunay neighbours when there are
         at least 2 of them (one surface, most likely), else those plus the identified neighbours of
         its neighbours; nearest first, at most 8. Returns (indices, number of first-ring ones)."""
-        first = [n for n in self.nbrs[s] if self.fibre[n] >= 0 and n != s]
-        ring = set(first)
-        if len(first) < 2:
-            for n in self.nbrs[s]:
-                for m in self.nbrs[n]:
-                    if m != s and self.fibre[m] >= 0:
-                        ring.add(m)
-        ring = np.array(sorted(ring), dtype=np.int64)
+        nb = self.nbrs[s]
+        first = nb[(self.fibre[nb] >= 0) & (nb != s)]
+        if len(first) < 2 and len(nb):
+            second = np.concatenate([self.nbrs[n] for n in nb.tolist()])
+            ring = np.unique(np.concatenate([first, second[(second != s) & (self.fibre[second] >= 0)]]))
+        else:
+            ring = np.sort(first)  # (a neighbour list holds each neighbour once)
         if ring.size:
-            d = np.linalg.norm(self.uv[ring] - self.uv[s], axis=1)
-            ring = ring[np.argsort(d, kind="stable")[:8]]
+            d = self.uv[ring] - self.uv[s]
+            ring = ring[np.argsort(np.sqrt(np.add.reduce(d * d, axis=1)), kind="stable")[:8]]  # np.linalg.norm's sum
         return ring, len(first)
 
     def predict(self, s, cand, gsim=None):
@@ -479,15 +478,17 @@ class _State:
         pred, psig = self.predict(s, cand, gsim)
         if pred is None:
             return None
-        r = np.linalg.norm(pred - self.uv[s], axis=1) / self.spacing[s]
+        d = pred - self.uv[s]
+        r = np.sqrt(np.add.reduce(d * d, axis=1)) / self.spacing[s]  # np.linalg.norm's sum, without its overhead
         r = np.where(np.isfinite(r), r, np.inf)
-        cost = (r / psig) ** 2 + self.colour_cost[s, cand]
+        ccost = self.colour_cost[s, cand]
+        cost = (r / psig) ** 2 + ccost
         none = 2 * self.o.none_cost
-        m = min(cost.min(), none)
-        w = np.exp(-0.5 * (cost - m))
-        share = w / (w.sum() + np.exp(-0.5 * (none - m)))
         k = int(np.argmin(cost))
-        return float(share[k]), int(cand[k]), float(r[k]), float(self.colour_cost[s, cand[k]])
+        m = min(float(cost[k]), none)
+        w = np.exp(-0.5 * (cost - m))
+        share = float(w[k]) / (float(w.sum()) + float(np.exp(-0.5 * (none - m))))
+        return share, int(cand[k]), float(r[k]), float(ccost[k])
 
     def propagate(self) -> int:
         o = self.o
@@ -623,20 +624,17 @@ class _State:
             return 0
         best_col = np.min(self.colour_cost[free], axis=1)
         ident = np.flatnonzero(self.fibre >= 0)
-        # all (free, identified) pairs at once first: moves only remove candidates (the free list is
-        # fixed, a spot that receives a fibre stops being free), so none now means none at all
+        # every (free, identified) pair's test at once: a move hands an identified spot's fibre to a
+        # free spot, which stops being free; the identified spots' fibres and the free list are
+        # otherwise fixed, so only "still free" changes as the identified spots are taken in order
         cc = self.colour_cost[free][:, self.fibre[ident]]
         dist = np.linalg.norm(self.uv[free][:, None, :] - self.uv[ident][None, :, :], axis=2)
-        if not np.any(np.isfinite(cc) & (cc <= self.o.max_colour_sigma**2) & (cc <= best_col[:, None])
-                      & (dist <= self.o.split_max_spacings * self.spacing[ident][None, :])
-                      & (intensity[free][:, None] > intensity[ident][None, :])):
-            return 0
-        for s in ident:
-            f = self.fibre[s]
-            cc = self.colour_cost[free, f]
-            near = np.linalg.norm(self.uv[free] - self.uv[s], axis=1) <= self.o.split_max_spacings * self.spacing[s]
-            ok = np.isfinite(cc) & (cc <= self.o.max_colour_sigma**2) & (cc <= best_col) & near \
-                & (intensity[free] > intensity[s]) & (self.fibre[free] < 0)
+        allowed = np.isfinite(cc) & (cc <= self.o.max_colour_sigma**2) & (cc <= best_col[:, None]) \
+            & (dist <= self.o.split_max_spacings * self.spacing[ident][None, :]) \
+            & (intensity[free][:, None] > intensity[ident][None, :])
+        for j in np.flatnonzero(allowed.any(axis=0)):
+            s, f = ident[j], self.fibre[ident[j]]
+            ok = allowed[:, j] & (self.fibre[free] < 0)
             if not ok.any():
                 continue
             s2 = int(free[ok][np.argmax(intensity[free][ok])])
