@@ -197,7 +197,7 @@ def decode_image(image: np.ndarray, reference: ReferencePattern, *, channel_scal
         img = _finite(img, where="decode_image", intensity=s)
         s, block_means = read(img)
     if specular and C >= 3:  # with fewer channels colour cannot tell a highlight from a spot
-        img, highlight = remove_specular(img, intensity=s, copy=False)
+        img, highlight = remove_specular(img, intensity=s, copy=False, check_finite=False)  # (made finite above)
         if highlight.any():
             s = s.copy()
             s[highlight] = channel_sum(img[highlight][None])[0]

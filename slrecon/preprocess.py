@@ -247,7 +247,7 @@ def _blur_constant(image: np.ndarray, sigma: float, ksize: int) -> np.ndarray:
 
 def remove_specular(image: np.ndarray, *, threshold: float | None = None, dilation_px: int = 3,
                     white_angle_rad: float = DEFAULT_WHITE_ANGLE_RAD, intensity: np.ndarray | None = None,
-                    copy: bool = True) -> tuple[np.ndarray, np.ndarray]:
+                    copy: bool = True, check_finite: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Detect specular highlights and replace them from their surroundings (paper Section 2.4).
 
     Steps: (1) high-intensity detection: a pixel is a highlight seed when its channel sum
@@ -267,8 +267,9 @@ def remove_specular(image: np.ndarray, *, threshold: float | None = None, dilati
     image : (H, W, C) float. threshold : channel-sum level, same units as the image (None: the
     robust default above). intensity : (H, W) float64 ``channel_sum(image)`` when the caller has
     it (not recomputed). copy : False returns the (finite) input itself when there is nothing to
-    replace (for a caller that will not modify it). Returns (cleaned image (H, W, C) same dtype,
-    mask (H, W) bool of the replaced pixels). Pixels outside the mask are returned bit for bit
+    replace (for a caller that will not modify it). check_finite : False when the caller has already
+    replaced NaN/inf (as decode_image has: the test is not made twice). Returns (cleaned image
+    (H, W, C) same dtype, mask (H, W) bool of the replaced pixels). Pixels outside the mask are returned bit for bit
     unchanged. Limitation: an image whose brightest 0.1 % is genuinely white (a white-light image of
     a white target) loses that 0.1 % to interpolation; pass an explicit ``threshold`` (e.g. the
     sensor's clip level).
@@ -276,7 +277,7 @@ def remove_specular(image: np.ndarray, *, threshold: float | None = None, dilati
     image = check_image(image)
     if dilation_px < 0:
         raise ValueError(f"remove_specular: dilation_px must be >= 0, got {dilation_px}")
-    finite = _finite(image, where="remove_specular", intensity=intensity)
+    finite = _finite(image, where="remove_specular", intensity=intensity) if check_finite else image
     s = intensity if intensity is not None and finite is image else channel_sum(finite)
     if threshold is None:
         threshold, bright = _top_percentile(s, DEFAULT_HIGHLIGHT_PERCENTILE)
