@@ -666,51 +666,70 @@ def intensity_and_block_means(const float[:, :, ::1] image, Py_ssize_t block, bi
     return s_arr, means
 
 
-def block_pairs(const double[:, ::1] uv, double reach_px, Py_ssize_t block, Py_ssize_t nv, Py_ssize_t nu,
-                bint checkerboard=False):
-    """Which blocks of an nv x nu grid of block x block pixel blocks (row-major, a block's centre at
-    ((i + 0.5) block - 0.5, (j + 0.5) block - 0.5)) lie near which spot centres uv (N, 2) px.
+def gap_pairs(const double[:, ::1] uv, const double[::1] knots, Py_ssize_t block, Py_ssize_t nv, Py_ssize_t nu,
+              bint checkerboard=False):
+    """The halo model's gap blocks and their (gap block, spot) pairs with hat-function weights.
 
-    checkerboard : only the blocks (row j, column i) with j + i even (the others: nearest NaN, no pairs).
-    Returns (nearest (G,) distance px of each block centre to its nearest spot centre (inf outside every
-    spot's window of ceil(reach / block) + 1 blocks), and every pair closer than ``reach_px`` as
-    (block (E,), spot (E,), distance (E,)), spot by spot, each spot's blocks in raster order)."""
-    cdef Py_ssize_t N = uv.shape[0], bi, bj, k, n_reach, e = 0, g, j0, i0, i_lo, i_hi, ii
-    cdef Py_ssize_t step = 2 if checkerboard else 1
-    cdef double centre = (block - 1) / 2.0, d, u, v, du, dv
+    Blocks: an nv x nu grid of block x block pixel blocks (row-major, a block's centre at
+    ((i + 0.5) block - 0.5, (j + 0.5) block - 0.5)); checkerboard: only those (row j, column i) with
+    j + i even. A gap block's nearest spot centre (uv (N, 2) px) is at r0 <= d < R, knots (B + 1,)
+    equally spaced from r0 to R. Returns (nearest (G,) distance px of each block centre to its
+    nearest spot centre (inf outside every spot's window of ceil(R / block) + 1 blocks, NaN for a
+    block the checkerboard leaves out), gaps (n_gap,) the gap blocks in raster order, and every
+    pair of a gap block and a spot closer than R, spot by spot, each spot's blocks in raster order,
+    as (gap number (E,) into ``gaps``, spot (E,), left knot b (E,) in 0..B-1, weight t (E,) of knot
+    b + 1): linear interpolation at clip((d - r0) / (knot spacing), 0, B))."""
+    cdef Py_ssize_t N = uv.shape[0], B = knots.shape[0] - 1, bi, bj, k, n_reach, e = 0, g, j0, i0, i_lo, i_hi, ii
+    cdef Py_ssize_t step = 2 if checkerboard else 1, pass_, n_gap = 0, b
+    cdef double centre = (block - 1) / 2.0, d, u, v, du, dv, x
+    cdef double r0 = knots[0], R = knots[B], spacing = knots[1] - knots[0]
     nearest = np.empty(nv * nu)
     cdef double[::1] near = nearest
     for bj in range(nv):
         for bi in range(nu):
             near[bj * nu + bi] = NAN if checkerboard and (bi + bj) % 2 else INFINITY
-    n_reach = <Py_ssize_t>ceil(reach_px / block) + 1
+    gap_number = np.full(nv * nu, -1, dtype=np.int64)
+    cdef int64_t[::1] number = gap_number
+    n_reach = <Py_ssize_t>ceil(R / block) + 1
     cdef Py_ssize_t cap = max(N * (2 * n_reach + 1) * (2 * n_reach + 1), 1)
-    rows = np.empty(cap, dtype=np.int64)
-    spots = np.empty(cap, dtype=np.int64)
-    dist = np.empty(cap)
-    cdef int64_t[::1] R = rows, S = spots
-    cdef double[::1] D = dist
-    for k in range(N):
-        u, v = uv[k, 0], uv[k, 1]
-        if not (isfinite(u) and isfinite(v)):
-            continue
-        j0 = <Py_ssize_t>floor(v / block)
-        i0 = <Py_ssize_t>floor(u / block)
-        for bj in range(max(j0 - n_reach, 0), min(j0 + n_reach + 1, nv)):
-            i_lo, i_hi = max(i0 - n_reach, 0), min(i0 + n_reach + 1, nu)
-            if checkerboard and (i_lo + bj) % 2:
-                i_lo += 1  # the first block of the row's colour
-            for ii in range((i_hi - i_lo + step - 1) // step):  # (a counter: a variable-step range is Python's)
-                bi = i_lo + ii * step
-                du, dv = bi * block + centre - u, bj * block + centre - v
-                d = sqrt(du * du + dv * dv)
-                g = bj * nu + bi
-                if d < near[g]:
-                    near[g] = d
-                if d < reach_px:
-                    R[e], S[e], D[e] = g, k, d
-                    e += 1
-    return nearest, rows[:e].copy(), spots[:e].copy(), dist[:e].copy()
+    pair_gap = np.empty(cap, dtype=np.int64)
+    pair_spot = np.empty(cap, dtype=np.int64)
+    knot = np.empty(cap, dtype=np.int64)
+    weight = np.empty(cap)
+    cdef int64_t[::1] PG = pair_gap, PS = pair_spot, PK = knot
+    cdef double[::1] PT = weight
+    for pass_ in range(2):  # the nearest distances first, then the pairs of the gap blocks they make
+        if pass_ == 1:
+            for g in range(nv * nu):
+                if near[g] >= r0 and near[g] < R:
+                    number[g] = n_gap
+                    n_gap += 1
+        for k in range(N):
+            u, v = uv[k, 0], uv[k, 1]
+            if not (isfinite(u) and isfinite(v)):
+                continue
+            j0 = <Py_ssize_t>floor(v / block)
+            i0 = <Py_ssize_t>floor(u / block)
+            for bj in range(max(j0 - n_reach, 0), min(j0 + n_reach + 1, nv)):
+                i_lo, i_hi = max(i0 - n_reach, 0), min(i0 + n_reach + 1, nu)
+                if checkerboard and (i_lo + bj) % 2:
+                    i_lo += 1  # the first block of the row's colour
+                for ii in range((i_hi - i_lo + step - 1) // step):  # (a counter: a variable-step range is Python's)
+                    bi = i_lo + ii * step
+                    du, dv = bi * block + centre - u, bj * block + centre - v
+                    d = sqrt(du * du + dv * dv)
+                    g = bj * nu + bi
+                    if pass_ == 0:
+                        if d < near[g]:
+                            near[g] = d
+                    elif d < R and number[g] >= 0:
+                        x = (d - r0) / spacing
+                        x = 0.0 if x < 0.0 else (<double>B if x > B else x)
+                        b = min(<Py_ssize_t>x, B - 1)
+                        PG[e], PS[e], PK[e], PT[e] = number[g], k, b, x - b
+                        e += 1
+    gaps = np.flatnonzero(gap_number >= 0)
+    return nearest, gaps, pair_gap[:e].copy(), pair_spot[:e].copy(), knot[:e].copy(), weight[:e].copy()
 
 
 def gap_design(const int64_t[::1] gap, const int64_t[::1] spot, const int64_t[::1] knot, const double[::1] t,

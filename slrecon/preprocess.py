@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from slrecon._kernels import (block_pairs, gap_design, halo_pair_sums, intensity_and_block_means,
+from slrecon._kernels import (gap_design, gap_pairs, halo_pair_sums, intensity_and_block_means,
                               segment_channel_sums)
 
 __all__ = ["check_image", "remove_specular", "smooth", "colour_vectors", "spectral_angle", "spot_halos", "SpotHalos",
@@ -352,14 +352,6 @@ class SpotHalos:
             return np.where(own > 0, np.linalg.norm(self.halo, axis=1) / own, np.inf)
 
 
-def _hat_weights(d: np.ndarray, knots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Linear interpolation on equally spaced ``knots`` (B + 1,): (left knot index (M,) in 0..B-1,
-    weight of the right knot (M,) in [0, 1]); distances outside the knots are clamped to them."""
-    x = np.clip((d - knots[0]) / (knots[1] - knots[0]), 0.0, len(knots) - 1.0)
-    b = np.minimum(x.astype(np.int64), len(knots) - 2)
-    return b, x - b
-
-
 def _medians(a: np.ndarray, *, overwrite: bool = False) -> np.ndarray:
     """``np.median(a, axis=-1)`` of a finite (..., n) array, n >= 1, by one partition at the lower
     middle (np.median's two-rank partition costs ~5x as much); the mean of the two middle values
@@ -511,21 +503,18 @@ def fit_halos(image: np.ndarray, labels: np.ndarray, uv: np.ndarray, sums: np.nd
         block_means = intensity_and_block_means(np.ascontiguousarray(image, dtype=np.float32), int(block_px),
                                                 bool(checkerboard), False)[1]
     means = block_means
-    nearest, rows, spots, dist = block_pairs(np.ascontiguousarray(uv, np.float64), float(knots[-1]), int(block_px),
-                                             image.shape[0] // block_px, image.shape[1] // block_px, bool(checkerboard))
+    # the gap blocks and their (gap, spot) pairs with the hat weights of their distance (compiled)
+    nearest, gaps, gap_rows, gap_spot, b, t = gap_pairs(np.ascontiguousarray(uv, np.float64), knots, int(block_px),
+                                                        image.shape[0] // block_px, image.shape[1] // block_px,
+                                                        bool(checkerboard))
     far = np.flatnonzero(nearest >= knots[-1])  # (a block left out has nearest NaN: neither far nor a gap)
     background = _medians(np.take(means, far, axis=1), overwrite=True) if far.size >= 4 * B else np.zeros(C)
-    is_gap = (nearest >= knots[0]) & (nearest < knots[-1])
-    n_gap = int(is_gap.sum())
+    n_gap = gaps.size
     if n_gap < 4 * B:
         return empty
     S = raw - area[:, None] * background
-    y_c = np.take(means, np.flatnonzero(is_gap), axis=1) - background[:, None]  # (C, gaps)
-    keep = is_gap[rows]
-    gap_rows, gap_spot = (np.cumsum(is_gap) - 1)[rows[keep]], spots[keep]
+    y_c = np.take(means, gaps, axis=1) - background[:, None]  # (C, gaps)
     # gap design D[c, g, b] = sum_k P_kc phi_b(d_gk) (compiled: slrecon._kernels.gap_design)
-    b, t = _hat_weights(dist[keep], knots)
-    gap_rows, gap_spot = np.ascontiguousarray(gap_rows, dtype=np.int64), np.ascontiguousarray(gap_spot, dtype=np.int64)
     pj, pk, Q = _segment_kernel_sums(labels, uv, knots, box, checkerboard)
     P = S.copy()
     tau = np.zeros((C, B))

@@ -194,7 +194,7 @@ def test_watershed_equals_skimage():
 def test_segment_sums_spread_and_block_means_match_numpy():
     """Per-segment sums and colour spread, block means and block-spot pairs against their numpy
     definitions (sums in float64 of float32 pixels: 1e-12 relative)."""
-    from slrecon._kernels import block_pairs, intensity_and_block_means, segment_channel_sums, segment_colour_spread
+    from slrecon._kernels import gap_pairs, intensity_and_block_means, segment_channel_sums, segment_colour_spread
 
     rng = np.random.default_rng(7)
     H, W, C, n = 37, 50, 4, 6
@@ -228,25 +228,35 @@ def test_segment_sums_spread_and_block_means_match_numpy():
     nv, nu = H // block, W // block
     want = image[:nv * block, :nu * block].astype(np.float64).reshape(nv, block, nu, block, C).mean(axis=(1, 3))
     np.testing.assert_allclose(means, want.reshape(-1, C).T, rtol=1e-12)
-    nearest, rows, spots, dist = block_pairs(uv, reach, block, nv, nu)
+    knots = np.linspace(2.5, reach, 5)  # the halo model's gap: nearest spot centre in [2.5, 9) px
+    nearest, gaps, pair_gap, pair_spot, knot, t = gap_pairs(uv, knots, block, nv, nu)
     jj, ii = np.divmod(np.arange(nv * nu), nu)
     d = np.hypot(ii[None] * block + 1.5 - uv[:, :1], jj[None] * block + 1.5 - uv[:, 1:])  # (spots, blocks)
-    close = d < reach
-    assert np.array_equal(spots, np.nonzero(close)[0]) and np.array_equal(rows, np.nonzero(close)[1])
-    np.testing.assert_allclose(dist, d[close], rtol=1e-12)
     near_enough = np.isfinite(nearest)
     np.testing.assert_allclose(nearest[near_enough], d.min(axis=0)[near_enough], rtol=1e-12)
     assert np.all(d.min(axis=0)[~near_enough] >= reach)  # blocks left at inf are beyond the reach
+    gap = (nearest >= knots[0]) & (nearest < knots[-1])
+    assert np.array_equal(gaps, np.flatnonzero(gap)) and gaps.size > 0
+    close = (d < reach) & gap[None, :]  # spot by spot, blocks in raster order
+    number = np.cumsum(gap) - 1
+    assert np.array_equal(pair_spot, np.nonzero(close)[0]) and np.array_equal(pair_gap, number[np.nonzero(close)[1]])
+    x = np.clip((d[close] - knots[0]) / (knots[1] - knots[0]), 0.0, 4.0)  # linear interpolation on the knots
+    want_knot = np.minimum(x.astype(np.int64), 3)
+    assert np.array_equal(knot, want_knot)
+    np.testing.assert_allclose(t, x - want_knot, rtol=0, atol=1e-12)
     # checkerboard: the blocks with row + column even exactly as above, the others left out
     no_s, half_means = intensity_and_block_means(image, block, True, False)
-    half = block_pairs(uv, reach, block, nv, nu, True)
+    half = gap_pairs(uv, knots, block, nv, nu, True)
     even = (jj + ii) % 2 == 0
     assert no_s is None and intensity_and_block_means(image, 0, False, True)[1] is None
     np.testing.assert_array_equal(half_means[:, even], means[:, even])
     assert np.all(half_means[:, ~even] == 0) and np.all(np.isnan(half[0][~even]))
     np.testing.assert_array_equal(half[0][even], nearest[even])
-    in_half = even[rows]
-    for a, b in zip(half[1:], (rows[in_half], spots[in_half], dist[in_half])):
+    assert np.array_equal(half[1], np.flatnonzero(gap & even))
+    in_half = even[gaps[pair_gap]]
+    renumber = np.cumsum(gap & even) - 1
+    np.testing.assert_array_equal(half[2], renumber[gaps[pair_gap[in_half]]])
+    for a, b in zip(half[3:], (pair_spot[in_half], knot[in_half], t[in_half])):
         np.testing.assert_array_equal(a, b)
 
 
