@@ -716,13 +716,15 @@ def gap_pairs(const double[:, ::1] uv, const double[::1] knots, Py_ssize_t block
                     i_lo += 1  # the first block of the row's colour
                 for ii in range((i_hi - i_lo + step - 1) // step):  # (a counter: a variable-step range is Python's)
                     bi = i_lo + ii * step
+                    g = bj * nu + bi
+                    if pass_ == 1 and number[g] < 0:
+                        continue
                     du, dv = bi * block + centre - u, bj * block + centre - v
                     d = sqrt(du * du + dv * dv)
-                    g = bj * nu + bi
                     if pass_ == 0:
                         if d < near[g]:
                             near[g] = d
-                    elif d < R and number[g] >= 0:
+                    elif d < R:
                         x = (d - r0) / spacing
                         x = 0.0 if x < 0.0 else (<double>B if x > B else x)
                         b = min(<Py_ssize_t>x, B - 1)
