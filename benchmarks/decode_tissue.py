@@ -13,6 +13,8 @@ frame, peak memory <= 1 GB (ru_maxrss of the run); and the two methods' agreemen
 spots, centroids within 0.1 px for >= 99 %),
 with each method's median centroid error against the ray-cast truth (visible spots within 3 px).
 Scoring (the truth set, metrics) is not timed: it is the harness's work, not the decoder's.
+The process's first decode of each method (its first page faults and one-time tables) is timed
+apart (``first_decode_s``) and left out of the figures, as a stream decoder pays it once.
 Freed memory is kept in the process (slrecon.memory, as a stream decoder would run; the JSON says
 so); ``--no-retain-memory`` measures glibc's default, where each frame page-faults its arrays again.
 A machine speed probe (``machine_probe_ms``) is taken before and after: on a shared host compare
@@ -129,8 +131,14 @@ def main() -> None:
     args = parser.parse_args()
     retained = False if args.no_retain_memory else retain_freed_memory()
     probe_before = machine_probe_ms()
+    # A stream decoder's first frame pays the process's first page faults (its arrays' memory, kept
+    # for the frames after it: slrecon.memory) and one-time tables; timed apart, not in the figures
+    first = suite_frames(SUITES[0], args.camera, args.cache)[0]
+    cold_s = {method: time_frame(first, method, 1)["total"] for method in ("fast", "ncut")}
+    print(f"first decodes in this process (not in the figures): fast {1e3 * cold_s['fast']:.0f} ms, "
+          f"ncut {1e3 * cold_s['ncut']:.0f} ms")
     results = {"threads": 1, "runs": args.runs, "camera": args.camera, "targets_s": TARGET_S,
-               "retain_freed_memory": retained,
+               "retain_freed_memory": retained, "first_decode_s": cold_s,
                "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(),
                            "python": platform.python_version(), "numpy": np.__version__, "opencv": cv2.__version__},
                "suites": {}}
