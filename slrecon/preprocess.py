@@ -269,10 +269,10 @@ def remove_specular(image: np.ndarray, *, threshold: float | None = None, dilati
     it (not recomputed). copy : False returns the (finite) input itself when there is nothing to
     replace (for a caller that will not modify it). check_finite : False when the caller has already
     replaced NaN/inf (as decode_image has: the test is not made twice). Returns (cleaned image
-    (H, W, C) same dtype, mask (H, W) bool of the replaced pixels). Pixels outside the mask are returned bit for bit
-    unchanged. Limitation: an image whose brightest 0.1 % is genuinely white (a white-light image of
-    a white target) loses that 0.1 % to interpolation; pass an explicit ``threshold`` (e.g. the
-    sensor's clip level).
+    (H, W, C) same dtype, mask (H, W) bool of the replaced pixels). Pixels outside the mask are
+    returned bit for bit unchanged. Limitation: an image whose brightest 0.1 % is genuinely white (a
+    white-light image of a white target) loses that 0.1 % to interpolation; pass an explicit
+    ``threshold`` (e.g. the sensor's clip level).
     """
     image = check_image(image)
     if dilation_px < 0:
@@ -432,9 +432,9 @@ def spot_halos(image: np.ndarray, labels: np.ndarray, centres_px, **model) -> Sp
     true fibre colours on the heart and bowel suite frames with 2 / 3 / 4 rounds: 90th percentile
     5.51 / 5.48 / 5.53 deg heart 8-band, 36.8 / 37.1 / 37.0 deg bowel 8-band, medians within
     0.07 deg; identification the same but for 1 spot in 1269 on the bowel); the halo of spot j is
-    the sum over its pixels x and the other spots k of P_k tau(max(|x - x_k|, r0)). On a frame without subsurface
-    scattering the gaps are dark, tau ~ 0 and ``own`` = the segment sums. Fewer than 2 spots, or
-    fewer gap blocks than 4 x n_knots: no model (halo 0, background 0).
+    the sum over its pixels x and the other spots k of P_k tau(max(|x - x_k|, r0)). On a frame
+    without subsurface scattering the gaps are dark, tau ~ 0 and ``own`` = the segment sums. Fewer
+    than 2 spots, or fewer gap blocks than 4 x n_knots: no model (halo 0, background 0).
     """
     image = _finite(check_image(image), where="spot_halos")
     labels = np.asarray(labels)
