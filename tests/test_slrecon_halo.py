@@ -113,7 +113,7 @@ def test_spot_halos_recovers_each_spots_own_colour_and_the_halo_kernel():
     np.testing.assert_allclose(h.kernel[:, sampled], np.broadcast_to(expected, (3, sampled.sum())), rtol=0.1)
 
 
-def test_checkerboard_half_of_the_gaps_gives_the_same_model():
+def test_checkerboard_half_sampling_gives_the_same_model():
     """The default fit samples half of everything, on a checkerboard: the gap and far blocks, and
     the segment pixels its halo sums run over (a quadrature of the smooth kernel). On the hex scene
     (2.2k gap blocks, 8 knots, 12 px segments) the kernels of the two fits agree within 1 % of the
