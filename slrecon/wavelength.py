@@ -135,8 +135,8 @@ class WavelengthLUT:
         for start in range(0, rows.size, chunk):
             idx = rows[start:start + chunk]
             # (n, M) cosines, meant clipped to [-1, 1] (rounding can put a product of unit vectors
-            # just outside); only the rows that reach past 1 are clipped whole (their argmax is the
-            # first entry at 1), the rest is clipped where it is used
+            # just outside); only the rows whose maximum is past 1 (or <= -1) are clipped whole
+            # (their argmax is then the first entry at the bound), the rest where it is used
             cos = u[idx] @ self.vectors.T
             n = np.arange(idx.size)
             j = np.argmax(cos, axis=1)
