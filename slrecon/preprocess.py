@@ -472,11 +472,16 @@ def update_block_means(means: np.ndarray, image: np.ndarray, changed: np.ndarray
     i0, i1 = cols[0] // block_px, min(cols[-1] // block_px + 1, nu)
     if checkerboard and (j0 + i0) % 2:  # start on a measured block: the patch's checkerboard is the image's
         i0, j0 = (i0 - 1, j0) if i0 > 0 else (i0, j0 - 1)
-    patch = image[j0 * block_px:j1 * block_px, i0 * block_px:i1 * block_px]
-    new = intensity_and_block_means(np.ascontiguousarray(patch, dtype=np.float32), int(block_px), bool(checkerboard),
-                                    False)[1]
+    new = _block_means(image[j0 * block_px:j1 * block_px, i0 * block_px:i1 * block_px], block_px, checkerboard)
     means.reshape(-1, nv, nu)[:, j0:j1, i0:i1] = new.reshape(-1, j1 - j0, i1 - i0)
     return means
+
+
+def _block_means(image: np.ndarray, block_px: int, checkerboard: bool) -> np.ndarray:
+    """The halo model's block means (C, G) of an (H, W, C) image (``channel_sum_and_block_means``
+    without the channel sum)."""
+    return intensity_and_block_means(np.ascontiguousarray(image, dtype=np.float32), int(block_px), bool(checkerboard),
+                                     False)[1]
 
 
 def fit_halos(image: np.ndarray, labels: np.ndarray, uv: np.ndarray, sums: np.ndarray, area: np.ndarray, *,
@@ -499,14 +504,14 @@ def fit_halos(image: np.ndarray, labels: np.ndarray, uv: np.ndarray, sums: np.nd
                       kernel=np.zeros((C, B + 1)), spacing_px=spacing, n_gap_px=0)
     if N < 2 or not spacing > 0:
         return empty
-    if block_means is None:
-        block_means = intensity_and_block_means(np.ascontiguousarray(image, dtype=np.float32), int(block_px),
-                                                bool(checkerboard), False)[1]
-    means = block_means
+    nv, nu = image.shape[0] // block_px, image.shape[1] // block_px
+    means = _block_means(image, block_px, checkerboard) if block_means is None else block_means
+    if means.shape != (C, nv * nu):
+        raise ValueError(f"fit_halos: block_means: expected shape {(C, nv * nu)} ({block_px} px blocks of the "
+                         f"{image.shape[0]} x {image.shape[1]} image), got {means.shape}")
     # the gap blocks and their (gap, spot) pairs with the hat weights of their distance (compiled)
     nearest, gaps, gap_rows, gap_spot, b, t = gap_pairs(np.ascontiguousarray(uv, np.float64), knots, int(block_px),
-                                                        image.shape[0] // block_px, image.shape[1] // block_px,
-                                                        bool(checkerboard))
+                                                        nv, nu, bool(checkerboard))
     far = np.flatnonzero(nearest >= knots[-1])  # (a block left out has nearest NaN: neither far nor a gap)
     background = _medians(np.take(means, far, axis=1), overwrite=True) if far.size >= 4 * B else np.zeros(C)
     n_gap = gaps.size

@@ -174,3 +174,17 @@ def test_halo_model_scales_with_each_channel():
         np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6 * np.abs(a).max(), err_msg=name)
     np.testing.assert_allclose(scaled.kernel, direct.kernel, rtol=1e-5, atol=1e-9)
     assert scaled.n_gap_px == direct.n_gap_px
+
+
+def test_fit_halos_names_block_means_of_the_wrong_shape():
+    """Block means from another block size (or image) are refused with the expected shape named."""
+    from slrecon.preprocess import channel_sum_and_block_means, fit_halos, segment_sums
+
+    image, labels, centres, _, _ = _hex_scene(halo_peak=0.04, noise_sigma=1e-4)
+    sums, area = segment_sums(image, labels, len(centres))
+    _, other = channel_sum_and_block_means(image, block_px=8)
+    with pytest.raises(ValueError, match="block_means: expected shape"):
+        fit_halos(image, labels, centres, sums, area, block_means=other)
+    _, same = channel_sum_and_block_means(image)
+    given = fit_halos(image, labels, centres, sums, area, block_means=same)
+    np.testing.assert_array_equal(given.own, fit_halos(image, labels, centres, sums, area).own)
