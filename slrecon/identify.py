@@ -148,7 +148,7 @@ def delaunay_neighbours(points, *, max_edge_factor: float | None = 2.5) -> list[
     if not len(e) and len(ok) >= 2:  # collinear or 2 points: chain along the main axis
         q = p[ok] - p[ok].mean(axis=0)
         axis = np.linalg.svd(q, full_matrices=False)[2][0]
-        order = ok[np.argsort(q @ axis)]
+        order = ok[np.argsort(q @ axis, kind="stable")]
         e = np.unique(np.sort(np.stack([order[:-1], order[1:]], axis=1), axis=1), axis=0)
     e = e.astype(np.int64).reshape(-1, 2)
     if len(e) and max_edge_factor is not None:
@@ -394,8 +394,9 @@ class _State:
         conf[order] = w / (np.add.reduceat(w, start) + np.exp(-0.5 * (none - m)))[group]
         ok = (conf >= o.seed_min_confidence) & (support >= o.seed_min_support) \
             & (cc[rows, fibres] <= o.max_colour_sigma**2)
-        # mutual best: the fibre's lowest-cost spot among all its candidate pairs
-        by_cost = np.argsort(total)
+        # mutual best: the fibre's lowest-cost spot among all its candidate pairs (of equal costs the
+        # first pair: a stable sort, whose order of ties is the same on every CPU)
+        by_cost = np.argsort(total, kind="stable")
         first_fibres, first = np.unique(fibres[by_cost], return_index=True)
         best_for_fibre = dict(zip(first_fibres.tolist(), by_cost[first].tolist(), strict=True))
         added = 0

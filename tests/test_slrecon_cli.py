@@ -72,7 +72,10 @@ def test_filters_file_and_calib_file(frames, tmp_path, capsys):
     f = resolve_filter_set("ms8")
     csv_path = tmp_path / "ms8.csv"
     lines = ["# the ms8 bands as curves", "wavelength_nm," + ",".join(f.names)]
-    lines += [f"{w:g}," + ",".join(f"{t:.8g}" for t in f.transmission[:, i]) for i, w in enumerate(f.wavelength_nm)]
+    # 17 significant digits write each float64 exactly: both decodes see the same curves, so their
+    # metrics are equal (not merely close, which would leave a near-threshold decision to rounding)
+    lines += [f"{w:.17g}," + ",".join(f"{t:.17g}" for t in f.transmission[:, i])
+              for i, w in enumerate(f.wavelength_nm)]
     csv_path.write_text("\n".join(lines) + "\n")
     meta = json.loads((frames["ms8"] / "frame.json").read_text())
     calib = meta["calibration"]

@@ -35,6 +35,8 @@ def test_retained_memory_is_reused_without_page_faults():
     # Default glibc: the 24 MiB frame and 24 MiB temporary are fresh mappings each time (measured
     # ~10700 minor faults over the 4 frames here; >= ~100 even if all were 2 MiB huge pages);
     # retained, the second frame on reuses the heap: 0 measured, < 100 allowed for the
-    # interpreter's own small allocations.
-    assert _page_faults("retain") < 100
-    assert _page_faults("default") > 100
+    # interpreter's own small allocations. Compared as a ratio, not against a fixed count, so that a
+    # host whose huge pages back the frames (~100 faults by default) still shows the difference.
+    retained, default = _page_faults("retain"), _page_faults("default")
+    assert retained < 100
+    assert default > 10 * max(retained, 1)
