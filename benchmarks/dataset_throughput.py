@@ -33,7 +33,7 @@ import time
 from pathlib import Path
 
 from slsim.dataset import run_sweep
-from slsim.frame import write_file_atomic
+from slio.atomic import write_file_atomic
 from slsim.sweep import load_sweep, sweep_from_dict
 
 REPO = Path(__file__).resolve().parents[1]
@@ -55,7 +55,7 @@ def measure(sweep, workers: int, threads: int, scratch: Path) -> dict:
     load_before = os.getloadavg()[0]
     started = time.perf_counter()
     summary = run_sweep(sweep, store, workers=workers, threads_per_worker=threads, force=True,
-                        progress=lambda done, failed, total, elapsed: finished_s.append(elapsed))
+                        progress=lambda fraction, message: finished_s.append(time.perf_counter() - started))
     wall_s = time.perf_counter() - started
     assert summary.complete == sweep.frames, summary
     runs = sorted((json.loads((p / "zarr.json").read_text())["attributes"]["run"]

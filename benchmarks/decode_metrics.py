@@ -36,7 +36,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 from slrecon.decode import decode_frame  # noqa: E402
-from slrecon.io import read_frame  # noqa: E402
+from slrecon.inputs import read_frame  # noqa: E402
 
 SCENES = {"plane": ROOT / "scenes" / "plane.toml", "sphere": ROOT / "scenes" / "sphere.toml"}
 #: A harder scene, not part of the targets (written into --frames): three small spheres (r 7-12 mm)

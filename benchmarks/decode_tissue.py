@@ -40,15 +40,15 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 from slbench.cli import DEFAULT_CACHE
-from slbench.run import frame_config, frame_hash, render_frame
+from slbench.run import cache_name, frame_spec_of, render_frame
 from slbench.suite import load_suite
 from slrecon.calibrate import truth_calibration
 from slrecon.decode import decode_image
-from slrecon.filters import filters_from_record
-from slrecon.io import read_frame
+from slio.filters import filter_set_from_record
+from slrecon.inputs import read_frame
 from slrecon.memory import retain_freed_memory
 from slrecon.reference import ReferencePattern
-from slsim.frame import write_file_atomic
+from slio.atomic import write_file_atomic
 
 cv2.setNumThreads(1)
 TARGET_S = {"fast": 0.050, "ncut": 2.0}
@@ -63,11 +63,11 @@ def suite_frames(name: str, camera: str, cache: Path) -> list[Path]:
     out = []
     for scene in suite.scenes:
         for pose in scene.poses:
-            cfg = frame_config(suite, scene, pose, camera, suite.seeds[0])
-            path = cache / f"{scene.name}-{pose.name}-{camera}-s{suite.seeds[0]}-{frame_hash(cfg)}"
+            spec = frame_spec_of(suite, scene, pose, camera, suite.seeds[0])
+            path = cache / cache_name(scene.name, pose.name, camera, suite.seeds[0], spec)
             if not (path / "frame.json").is_file():
                 print(f"rendering {path.name} ...", flush=True)
-                render_frame(cfg, path, source=str(scene.file))
+                render_frame(spec, path)
             out.append(path)
     return out
 
@@ -76,7 +76,7 @@ def time_frame(path: Path, method: str, runs: int) -> dict:
     """Median over ``runs`` of each stage's seconds (decode_image's own timings, as decode_frame calls it),
     the spot count and the centroids (N, 2) px."""
     fd = read_frame(path)
-    filters = filters_from_record(fd.record.get("filter_set"))
+    filters = filter_set_from_record(fd.record.get("filter_set"))
     reference = ReferencePattern.from_calibration(truth_calibration(path), filters)
     rows = []
     with warnings.catch_warnings():

@@ -14,8 +14,8 @@ import numpy as np
 
 from slsim import backend, preview
 from slsim.camera import CameraConfig
-from slsim.filters import load_filter_set
-from slsim.frame import write_file_atomic
+from slio.filters import load_filter_set
+from slio.atomic import write_file_atomic
 from slsim.projector import Projector
 from slsim.scene import load_scene
 from slsim.settings import RenderSettings

@@ -80,7 +80,7 @@ def run_group(scene_name: str, camera_name: str, method: str, spp_list: tuple[in
 
     backend.select_variant()
     from slsim.camera import CameraConfig
-    from slsim.filters import load_filter_set
+    from slio.filters import load_filter_set
     from slsim.projector import Projector
     from slsim.render import render_image
     from slsim.scene import load_scene

@@ -32,7 +32,7 @@ import numpy as np
 
 from slsim import sensor
 from slsim.camera import CameraConfig
-from slsim.frame import write_file_atomic
+from slio.atomic import write_file_atomic
 
 REPO = Path(__file__).resolve().parents[1]
 SHAPE = (768, 1024, 8)

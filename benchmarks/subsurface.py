@@ -26,8 +26,8 @@ import numpy as np
 from slsim import backend
 from slsim.camera import CameraConfig
 from slsim.diffusion import energy_radius_mm
-from slsim.filters import load_filter_set
-from slsim.frame import write_file_atomic
+from slio.filters import load_filter_set
+from slio.atomic import write_file_atomic
 from slsim.projector import N_FIBRES, Projector, ProjectorConfig
 from slsim.scene import load_scene, scene_from_dict
 from slsim.settings import RenderSettings

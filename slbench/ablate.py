@@ -32,9 +32,10 @@ from typing import Any
 
 import numpy as np
 
-from slbench.run import Progress, flat_metrics, run_suite
+from slbench.run import FrameCounter, flat_metrics, run_suite
 from slbench.suite import Suite, apply_overrides, suite_from_table
-from slsim.config import ConfigError, check_keys, read_toml
+from slio.errors import InputError
+from slio.validate import ConfigError, check_keys, read_toml
 
 __all__ = ["Axis", "Ablation", "load_ablation", "run_ablation", "plot_ablation", "write_ablation_report",
            "PLOTTED_METRICS", "ABLATION_FORMAT"]
@@ -102,7 +103,7 @@ def _axis(table: Any, base_table: dict, base_path: Path, *, source: str, field: 
         variant["name"] = f"{base_table.get('name', base_path.stem)}-{table['name']}-{labels[k]}"
         try:
             suites.append(suite_from_table(variant, base_path))
-        except ConfigError as exc:
+        except InputError as exc:
             raise ConfigError(f"{source}: {where} ({table['field']} = {value!r}): {exc}") from None
     return Axis(name=str(table["name"]), field=str(table["field"]), values=tuple(values), labels=tuple(labels),
                 suites=tuple(suites))
@@ -143,11 +144,11 @@ def _point_metrics(frames: list[dict], method: str) -> dict:
     return out
 
 
-def run_ablation(ablation: Ablation, cache_dir: str | Path, *, progress: Progress | None = None) -> dict:
+def run_ablation(ablation: Ablation, cache_dir: str | Path, *, progress: FrameCounter | None = None) -> dict:
     """Run every axis point's suite (renders cached and shared in cache_dir) and collect its metrics."""
-    from slsim.pipeline import _versions
+    from slsim.pipeline import package_versions
 
-    progress = progress or Progress(ablation.n_frames)
+    progress = progress or FrameCounter(ablation.n_frames)
     t0 = time.perf_counter()
     axes, render_s = [], 0.0
     for axis in ablation.axes:
@@ -158,7 +159,7 @@ def run_ablation(ablation: Ablation, cache_dir: str | Path, *, progress: Progres
             points.append({"label": label, "value": value, "n_frames": len(res["frames"]),
                            "metrics": _point_metrics(res["frames"], ablation.method), "aggregate": res["aggregate"]})
         axes.append({"name": axis.name, "field": axis.field, "points": points})
-    return {"format": ABLATION_FORMAT, "ablation": ablation.to_dict(), "axes": axes, "versions": _versions(),
+    return {"format": ABLATION_FORMAT, "ablation": ablation.to_dict(), "axes": axes, "versions": package_versions(),
             "timings_s": {"total": time.perf_counter() - t0, "render": render_s}}
 
 

@@ -14,11 +14,9 @@ import os
 import sys
 from pathlib import Path
 
-from slsim.backend import BackendError
-from slsim.config import ConfigError
-from slsim.frame import write_file_atomic
-from slrecon.decode import DecodeError
-from slrecon.io import FrameReadError
+from slio.atomic import write_file_atomic
+from slio.errors import run_command
+from slio.validate import ConfigError
 from slrecon.memory import retain_freed_memory
 
 DEFAULT_CACHE = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "slbench" / "frames"
@@ -111,7 +109,7 @@ def _report(args) -> int:
     from slbench.ablate import ABLATION_FORMAT, write_ablation_report
     from slbench.compare import load_results
     from slbench.report import write_report
-    from slsim.config import read_json
+    from slio.validate import read_json
 
     data = read_json(args.results, not_found="results file not found")
     if isinstance(data, dict) and data.get("format") == ABLATION_FORMAT:
@@ -125,11 +123,8 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(sys.argv[1:] if argv is None else list(argv))
     if args.command in ("run", "ablate"):
         retain_freed_memory()  # many frames decoded in one process (slrecon.memory)
-    try:
-        return {"run": _run, "compare": _compare, "ablate": _ablate, "report": _report}[args.command](args)
-    except (ConfigError, BackendError, DecodeError, FrameReadError, OSError) as exc:
-        print(f"slbench: error: {exc}", file=sys.stderr)
-        return 2
+    command = {"run": _run, "compare": _compare, "ablate": _ablate, "report": _report}[args.command]
+    return run_command("slbench", lambda: command(args))
 
 
 if __name__ == "__main__":

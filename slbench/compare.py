@@ -17,7 +17,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-from slsim.config import ConfigError, read_json
+from slio.validate import ConfigError, read_json
 
 __all__ = ["DEFAULT_TOLERANCES", "HIGHER_IS_BETTER", "MIN_SURFACE_POINTS", "Change", "parse_tolerance",
            "tolerances", "compare_results", "regressed", "format_table", "load_results"]

@@ -18,7 +18,7 @@ import numpy as np
 
 from slbench.run import group_key
 from slbench.suite import camera_label
-from slsim.config import ConfigError
+from slio.errors import InputError
 
 __all__ = ["PAPER_TABLE1", "PAPER_FIG5_TEXT", "table1_rows", "write_report", "plot_fig5", "plot_fig3",
            "plot_fig6", "wavelength_errors", "PAPER_FIG3_TEXT"]
@@ -131,8 +131,7 @@ def plot_fig3(results: dict, path: Path) -> Path:
     (yellow: the second-highest channel's response) and the fibres' wavelengths marked (top), and the
     decoder's estimated vs true wavelength of each matched spot, error bars = its uncertainty
     (bottom), for the suite's first decoder method."""
-    from slsim.filters import load_filter_set
-    from slsim.grid import WAVELENGTH_GRID_NM
+    from slio.filters import load_filter_set
 
     plt = _pyplot()
     method = results["suite"]["methods"][0]
@@ -143,16 +142,16 @@ def plot_fig3(results: dict, path: Path) -> Path:
         top, bottom = axes[0, k], axes[1, k]
         try:
             curves = load_filter_set(camera)
-        except ConfigError as exc:  # a filter file moved since the run: the scatter still stands
+        except InputError as exc:  # a filter file moved since the run: the scatter still stands
             curves = None
             top.text(0.5, 0.5, f"filter curves unavailable:\n{exc}", ha="center", va="center", fontsize=7,
                      transform=top.transAxes)
         if curves is not None:
             norm = curves.transmission / curves.transmission.max(axis=1, keepdims=True)
             for name, t in zip(curves.names, norm, strict=True):
-                top.plot(WAVELENGTH_GRID_NM, t, lw=1.2, label=name)
+                top.plot(curves.wavelength_nm, t, lw=1.2, label=name)
             if curves.n_channels >= 2:  # the paper's "overlapping area": where a second channel also responds
-                top.fill_between(WAVELENGTH_GRID_NM, 0, np.sort(norm, axis=0)[-2], color="gold", alpha=0.35, lw=0)
+                top.fill_between(curves.wavelength_nm, 0, np.sort(norm, axis=0)[-2], color="gold", alpha=0.35, lw=0)
         w = wavelength_errors(results, camera, method)
         fibres = np.unique(w["true_nm"])
         top.vlines(fibres, 0, 0.06, color="k", lw=0.4)

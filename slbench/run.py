@@ -2,12 +2,12 @@
 method and with the truth correspondences ("manual"), reconstruct with the frame's true
 calibration, and score (slbench.score).
 
-Frames are cached in ``cache_dir/<scene>-<pose>-<camera>-s<seed>-<hash>``, the hash (sha256, 16
-hex) of the frame's full configuration (``frame_config``: the scene table after overrides, the
-pose, camera geometry, filter set (with the file's text), sensor, exposure, spp, seed, slsim's
-version); slsim writes a frame directory atomically, so a directory that exists is complete.
-A posed frame's own record (``frame.json``) holds the un-posed scene table: ``slsim rerender``
-of it renders the scene as in its file; its ``scene.ply`` and truth are the posed scene's.
+Frames are cached in ``cache_dir/<scene>-<pose>-<camera>-s<seed>-<digest>``, the digest of the
+frame's specification (slsim.spec.FrameSpec: the scene table after overrides with the pose as its
+``[pose]`` table, camera geometry, filter set (with the file's text), sensor, probe, capture,
+render settings, exposure; ``frame_spec_of``) and slsim's version; slsim writes a frame directory
+atomically, so a directory that exists is complete. ``slsim rerender`` of a cached frame renders
+it again as it is, pose included.
 
 Results (``run_suite``, JSON-ready): {"suite": config, "versions", "frames": [per frame:
 scene, pose, camera, seed, frame (its directory in "cache"), cached, render_s, and per decoder (methods, "manual"):
@@ -18,21 +18,22 @@ wavelength estimates of its matched spots and the per-point surface errors (``sc
 from __future__ import annotations
 
 import hashlib
-import json
 import math
-import sys
 import time
 import warnings
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
 from slbench.score import metrics_dict, surface_scores
 from slbench.suite import Pose, SceneSpec, Suite, apply_overrides, camera_label
+from slio.errors import InputError
+from slio.jsonable import json_ready
+from slio.progress import Progress, ProgressLine
+from slio.validate import ConfigError
 
-__all__ = ["frame_config", "frame_hash", "pose_scene", "render_frame", "score_frame", "run_suite", "aggregate",
-           "flat_metrics", "group_key", "FLAT_METRICS", "Progress"]
+__all__ = ["frame_spec_of", "render_frame", "score_frame", "run_suite", "aggregate", "flat_metrics", "group_key",
+           "FLAT_METRICS", "FrameCounter", "cache_name"]
 
 #: Per-frame metrics that are aggregated and compared: name -> path in a decoder's result.
 FLAT_METRICS = {
@@ -48,80 +49,55 @@ FLAT_METRICS = {
 }
 
 
-class Progress:
-    """``slbench: [3/16] heart_phantom/yaw10/ms8/s0 ... ETA 42 s`` lines on stderr."""
+class FrameCounter:
+    """Counts the frames of a run done and shows each on a progress line (slio.progress):
+    ``[####------]  40%  [16/40] heart_phantom/yaw10/ms8/s0 (cached)  42.0 s, ETA 63 s``."""
 
-    def __init__(self, total: int, stream=None):
-        self.total, self.stream, self.start, self.done = total, stream or sys.stderr, time.monotonic(), 0
+    def __init__(self, total: int, progress: Progress | None = None):
+        self.total, self.done = max(total, 1), 0
+        self.progress = progress if progress is not None else ProgressLine(every_s=0.0)
 
     def __call__(self, label: str) -> None:
         self.done += 1
-        elapsed = time.monotonic() - self.start
-        eta = elapsed / self.done * (self.total - self.done)
-        self.stream.write(f"slbench: [{self.done}/{self.total}] {label}  {elapsed:.0f} s, ETA {eta:.0f} s\n")
-        self.stream.flush()
+        self.progress(self.done / self.total, f"[{self.done}/{self.total}] {label}")
 
 
-def frame_config(suite: Suite, scene: SceneSpec, pose: Pose, camera: str, seed: int) -> dict:
-    """Everything that determines a frame's pixels and truth (JSON-ready; hashed for the cache key)."""
+def cache_name(scene: str, pose: str, camera: str, seed: int, spec) -> str:
+    """The frame's cache directory name: readable parts, then 16 hex digits of the sha256 of its spec's
+    digest and slsim's version (a new slsim renders its frames anew)."""
     from importlib import metadata
 
-    from slsim.camera import CameraConfig, load_camera_geometry
-    from slsim.filters import filter_record
-
-    size = {k: v for k, v in (("width_px", suite.width_px), ("height_px", suite.height_px)) if v is not None}
-    geometry = load_camera_geometry(suite.sensor, **size) if suite.sensor else CameraConfig(**size)
-    return {"scene": apply_overrides(scene.table, pose.overrides, source=str(suite.source), field="pose.set"),
-            "pose": {k: v for k, v in pose.to_dict().items() if k not in ("name", "set")},
-            "camera": geometry.to_dict(), "filter_set": filter_record(camera),
-            "sensor": None if suite.sensor is None else asdict(suite.sensor_config()),
-            "exposure_ms": suite.exposure_ms, "spp": suite.spp, "seed": seed,
-            "slsim": metadata.version("slsim")}
+    key = hashlib.sha256(f"{spec.digest} slsim {metadata.version('slsim')}".encode()).hexdigest()[:16]
+    return f"{scene}-{pose}-{camera}-s{seed}-{key}"
 
 
-def frame_hash(config: dict) -> str:
-    """16 hex digits of the sha256 of the canonical JSON of ``config``."""
-    return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()[:16]
+def frame_spec_of(suite: Suite, scene: SceneSpec, pose: Pose, camera: str, seed: int):
+    """The slsim FrameSpec of one frame of the suite: the scene table after the pose's overrides, with
+    the pose's rigid move as the scene's ``[pose]`` table, the camera, the sensor (with the suite's
+    ``sensor_set``), the probe, capture, render settings (spp, the seed) and exposure."""
+    from slsim.settings import CaptureSettings, RenderSettings
+    from slsim.spec import frame_spec
+
+    table = apply_overrides(scene.table, pose.overrides, source=str(suite.source), field="pose.set")
+    move = pose.scene_pose()
+    if move is not None:
+        table["pose"] = move
+    try:
+        return frame_spec(table, scene_source=str(scene.file), camera=camera, sensor=suite.sensor,
+                          sensor_overrides=dict(suite.sensor_set), width_px=suite.width_px, height_px=suite.height_px,
+                          probe=suite.probe, capture=CaptureSettings(**dict(suite.capture)),
+                          render=RenderSettings(**{**dict(suite.render), "spp": suite.spp, "seed": seed}),
+                          exposure_s=None if suite.exposure_ms is None else suite.exposure_ms * 1e-3)
+    except InputError as exc:
+        raise ConfigError(f"{suite.source}: scene {scene.name!r}, pose {pose.name!r}, camera {camera!r}: {exc}") from None
 
 
-def _rotation(rotate_deg) -> np.ndarray:
-    ax, ay, az = np.radians(rotate_deg)
-    rx = np.array([[1, 0, 0], [0, np.cos(ax), -np.sin(ax)], [0, np.sin(ax), np.cos(ax)]])
-    ry = np.array([[np.cos(ay), 0, np.sin(ay)], [0, 1, 0], [-np.sin(ay), 0, np.cos(ay)]])
-    rz = np.array([[np.cos(az), -np.sin(az), 0], [np.sin(az), np.cos(az), 0], [0, 0, 1]])
-    return rz @ ry @ rx
-
-
-def pose_scene(scene, pose_cfg: dict):
-    """The slsim Scene with every shape moved rigidly by ``pose_cfg`` (frame_config's "pose")."""
-    if not any(pose_cfg["rotate_deg"]) and not any(pose_cfg["translate_mm"]):
-        return scene
-    centre = np.asarray(pose_cfg["center_mm"] if pose_cfg["center_mm"] is not None
-                        else scene.combined_mesh().bounds.mean(axis=0), dtype=np.float64)
-    T = np.eye(4)
-    T[:3, :3] = _rotation(pose_cfg["rotate_deg"])
-    T[:3, 3] = centre - T[:3, :3] @ centre + np.asarray(pose_cfg["translate_mm"], dtype=np.float64)
-    return scene.transformed(T)
-
-
-def render_frame(config: dict, out_dir: Path, *, source: str = "<suite>") -> float:
-    """Render the frame of ``config`` (frame_config) into out_dir (atomically); seconds taken."""
-    from slsim.camera import CameraConfig
-    from slsim.filters import load_filter_set
+def render_frame(spec, out_dir: Path) -> float:
+    """Render the frame of ``spec`` (an slsim FrameSpec) into out_dir (atomically); seconds taken."""
     from slsim.pipeline import make_frame, write_frame
-    from slsim.projector import Projector
-    from slsim.scene import scene_from_dict
-    from slsim.sensor import SensorConfig
-    from slsim.settings import RenderSettings
 
     t0 = time.perf_counter()
-    scene = pose_scene(scene_from_dict(config["scene"], source=source), config["pose"])
-    filter_set = load_filter_set(config["filter_set"]["spec"])
-    sensor = None if config["sensor"] is None else SensorConfig(**config["sensor"])
-    exposure = None if config["exposure_ms"] is None else config["exposure_ms"] * 1e-3
-    frame = make_frame(scene, CameraConfig(**config["camera"]), filter_set, Projector(),
-                       RenderSettings(spp=config["spp"], seed=config["seed"]), sensor=sensor, exposure_s=exposure)
-    write_frame(frame, out_dir, scene=scene, peak_wavelength_nm=filter_set.peak_wavelength_nm)
+    write_frame(make_frame(spec), out_dir)
     return time.perf_counter() - t0
 
 
@@ -157,7 +133,7 @@ def score_frame(frame_dir: Path, methods, *, manual: bool = True, identify_optio
 
     from slrecon.calibrate import truth_calibration
     from slrecon.decode import decode_frame
-    from slrecon.io import read_frame
+    from slrecon.inputs import read_frame
 
     fd = read_frame(frame_dir)
     calibration = truth_calibration(frame_dir)
@@ -223,41 +199,29 @@ def aggregate(frames: list[dict]) -> dict:
     return {key: {m: _stat([r[m] for r in rows]) for m in FLAT_METRICS} for key, rows in groups.items()}
 
 
-def _json_ready(x):
-    if isinstance(x, dict):
-        return {str(k): _json_ready(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_ready(v) for v in x]
-    if isinstance(x, (np.floating, float)):
-        return float(x) if math.isfinite(x) else None
-    if isinstance(x, np.integer):
-        return int(x)
-    return x
-
-
-def run_suite(suite: Suite, cache_dir: str | Path, *, progress: Progress | None = None) -> dict:
+def run_suite(suite: Suite, cache_dir: str | Path, *, progress: FrameCounter | None = None) -> dict:
     """Render / reuse, decode, reconstruct and score every frame of ``suite`` (module docstring)."""
-    from slsim.pipeline import _versions
+    from slsim.pipeline import package_versions
 
     cache = Path(cache_dir)
     cache.mkdir(parents=True, exist_ok=True)
-    progress = progress or Progress(suite.n_frames)
+    progress = progress or FrameCounter(suite.n_frames)
     frames, t0 = [], time.perf_counter()
     for scene in suite.scenes:
         for pose in scene.poses:
             for camera in suite.cameras:
                 for seed in suite.seeds:
-                    cfg = frame_config(suite, scene, pose, camera, seed)
+                    spec = frame_spec_of(suite, scene, pose, camera, seed)
                     cam_name = camera_label(camera).replace(":", "_")
-                    frame_dir = cache / f"{scene.name}-{pose.name}-{cam_name}-s{seed}-{frame_hash(cfg)}"
+                    frame_dir = cache / cache_name(scene.name, pose.name, cam_name, seed, spec)
                     cached = (frame_dir / "frame.json").is_file()
-                    render_s = 0.0 if cached else render_frame(cfg, frame_dir, source=str(scene.file))
+                    render_s = 0.0 if cached else render_frame(spec, frame_dir)
                     frames.append({"scene": scene.name, "pose": pose.name, "camera": camera, "seed": seed,
                                    "frame": frame_dir.name, "cached": cached, "render_s": render_s,
                                    "decoders": score_frame(frame_dir, suite.methods, manual=suite.manual,
                                                            identify_options=suite.identify_options())})
                     progress(f"{scene.name}/{pose.name}/{cam_name}/s{seed}{' (cached)' if cached else ''}")
-    return _json_ready({"format": "slbench-results/1", "suite": suite.to_dict(), "versions": _versions(),
+    return json_ready({"format": "slbench-results/1", "suite": suite.to_dict(), "versions": package_versions(),
                         "cache": str(cache),
                         "frames": frames, "aggregate": aggregate(frames),
                         "timings_s": {"total": time.perf_counter() - t0,

@@ -7,6 +7,9 @@ A suite file::
     sensor = "icx204_endoscope"         # a camera in cameras/ or a camera TOML; "none": noise-free radiance
     sensor_set = { read_noise_e = 24.0 }     # optional slsim.sensor.SensorConfig fields overriding the sensor's
     exposure_ms = 10.0                  # optional; default auto-exposure
+    probe = "paper"                     # optional: a probe in probes/ or a probe TOML file (default the paper's)
+    capture = { mode = "sequential" }   # optional slsim.settings.CaptureSettings fields (default: auto)
+    render = { max_depth = 4 }          # optional slsim.settings.RenderSettings fields but spp and seed
     spp = 4
     width_px = 320                      # optional; default the sensor camera's (1024 x 768)
     height_px = 240
@@ -29,7 +32,7 @@ A suite file::
     translate_mm = [0.0, 0.0, 0.0]      # applied after the rotation
     set = { "rig.projector_roll_deg" = 5.0 }          # per-pose overrides
 
-Every error names the file and the field (slsim.config.ConfigError).
+Every error names the file and the field (slio.validate.ConfigError).
 """
 from __future__ import annotations
 
@@ -39,7 +42,8 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from slsim.config import ConfigError, as_float, as_int, as_vector, check_keys, read_toml
+from slio.errors import InputError
+from slio.validate import ConfigError, as_float, as_int, as_vector, check_keys, read_toml, typed_fields
 
 __all__ = ["Pose", "SceneSpec", "Suite", "load_suite", "suite_from_table", "apply_overrides", "camera_label",
            "DECODER_METHODS"]
@@ -58,6 +62,15 @@ class Pose:
     center_mm: tuple[float, float, float] | None = None
     translate_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
     overrides: tuple[tuple[str, Any], ...] = ()
+
+    def scene_pose(self) -> dict | None:
+        """The rigid move as a scene's ``[pose]`` table (slsim.scene), None when it moves nothing."""
+        if not any(self.rotate_deg) and not any(self.translate_mm):
+            return None
+        table = {"rotate_deg": list(self.rotate_deg), "translate_mm": list(self.translate_mm)}
+        if self.center_mm is not None:
+            table["center_mm"] = list(self.center_mm)
+        return table
 
     def to_dict(self) -> dict:
         return {"name": self.name, "rotate_deg": list(self.rotate_deg),
@@ -92,6 +105,9 @@ class Suite:
     tolerance: tuple[tuple[str, str], ...] = ()
     identify: tuple[tuple[str, Any], ...] = ()
     sensor_set: tuple[tuple[str, Any], ...] = ()
+    probe: str | None = None
+    capture: tuple[tuple[str, Any], ...] = ()
+    render: tuple[tuple[str, Any], ...] = ()
 
     def sensor_config(self):
         """slsim.sensor.SensorConfig of ``sensor`` with the ``sensor_set`` fields (None: no sensor)."""
@@ -103,7 +119,7 @@ class Suite:
             return None
         try:
             return replace(load_sensor(self.sensor), **dict(self.sensor_set))
-        except ConfigError as exc:
+        except InputError as exc:
             raise ConfigError(f"{self.source}: sensor_set: {exc}") from None
 
     def identify_options(self):
@@ -121,7 +137,8 @@ class Suite:
                 "exposure_ms": self.exposure_ms, "spp": self.spp, "width_px": self.width_px,
                 "height_px": self.height_px, "methods": list(self.methods), "seeds": list(self.seeds),
                 "manual": self.manual, "tolerance": dict(self.tolerance), "identify": dict(self.identify),
-                "sensor_set": dict(self.sensor_set),
+                "sensor_set": dict(self.sensor_set), "probe": self.probe, "capture": dict(self.capture),
+                "render": dict(self.render),
                 "scenes": [{"file": str(s.file), "name": s.name, "poses": [p.to_dict() for p in s.poses]}
                            for s in self.scenes]}
 
@@ -210,7 +227,7 @@ def camera_label(spec: str) -> str:
 
 
 def _camera(spec: str, source: Path) -> str:
-    from slsim.filters import load_filter_set
+    from slio.filters import load_filter_set
 
     if spec in ("rgb", "ms8") or spec.startswith("equal:"):
         load_filter_set(spec)  # raises ConfigError on a bad equal:N spec
@@ -233,6 +250,16 @@ def _identify(table: Any, source: str) -> tuple[tuple[str, Any], ...]:
     return items
 
 
+def _settings(cls, table: Any, source: str, section: str, *, skip: tuple[str, ...]) -> dict:
+    """A suite's table of ``cls`` fields (CaptureSettings, RenderSettings), checked by building one."""
+    values = typed_fields(cls, table, source=source, section=section, skip=skip)
+    try:
+        cls(**values)
+    except InputError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+    return values
+
+
 def load_suite(path: str | Path) -> Suite:
     """Read and validate a suite TOML file (module docstring)."""
     path = Path(path)
@@ -241,12 +268,14 @@ def load_suite(path: str | Path) -> Suite:
 
 def suite_from_table(data: dict, path: Path) -> Suite:
     """Validate a suite table (a suite file's content; relative paths are relative to ``path``)."""
+    from slsim.projector import load_probe
     from slsim.sensor import SensorConfig, load_sensor
+    from slsim.settings import CaptureSettings, RenderSettings
 
     src = str(path)
     check_keys(data, source=src, section="", required=("name", "scene", "cameras"),
                optional=("sensor", "sensor_set", "exposure_ms", "spp", "width_px", "height_px", "methods", "seeds",
-                         "manual", "tolerance", "identify", "description"))
+                         "manual", "tolerance", "identify", "description", "probe", "capture", "render"))
     if not isinstance(data["scene"], list) or not data["scene"]:
         raise ConfigError(f"{src}: scene: expected one or more [[scene]] tables")
     scenes = tuple(_scene(t, source=path, field=f"scene[{i}]") for i, t in enumerate(data["scene"]))
@@ -275,7 +304,17 @@ def suite_from_table(data: dict, path: Path) -> Suite:
     tolerance = data.get("tolerance", {})
     if not isinstance(tolerance, dict):
         raise ConfigError(f"{src}: tolerance: expected a table of metric = value, got {tolerance!r}")
+    probe = data.get("probe")
+    if probe is not None:
+        if not isinstance(probe, str):
+            raise ConfigError(f"{src}: probe: expected a probe name or file, got {probe!r}")
+        if probe.endswith(".toml") and not Path(probe).is_absolute():
+            probe = str(path.parent / probe)
+        load_probe(probe)  # names the probe file and field
+    capture = _settings(CaptureSettings, data.get("capture", {}), src, "capture", skip=())
+    render = _settings(RenderSettings, data.get("render", {}), src, "render", skip=("spp", "seed"))
     suite = Suite(name=str(data["name"]), source=path, scenes=scenes, identify=_identify(data.get("identify", {}), src),
+                  probe=probe, capture=tuple(capture.items()), render=tuple(render.items()),
                   cameras=tuple(_camera(c, path) for c in _str_list(data, "cameras", source=src)),
                   sensor=sensor, sensor_set=tuple(sensor_set.items()),
                   exposure_ms=None if exposure is None else as_float(exposure, source=src, field="exposure_ms",

@@ -11,7 +11,7 @@ Stages (one module each; numpy in, numpy out, inputs never modified):
                 "ncut" (the paper's normalized cut, eq. 2-3), "ncut_components", "watershed" (fast)
 ``synthetic``   spot images with known truth, for tests and benchmarks
 ``geometry``    ``Calibration``: projection (cv2.projectPoints), fibre rays, epipolar distances, triangulation
-``filters``     ``FilterCurves``: filter sets from CSV curves / TOML bands / "rgb" / "ms8" (no slsim import)
+``filters``     ``FilterSet``: filter sets from CSV curves / TOML bands / "rgb" / "ms8" (no slsim import)
 ``reference``   ``ReferencePattern``: each fibre's reference-plane position and colour (from filters or a
                 labelled reference image)
 ``identify``    ``identify`` (exported as ``identify_spots``): the paper's identification (Delaunay
@@ -53,12 +53,12 @@ from slrecon.segment import SEGMENT_METHODS, Segmentation, SegmentationWarning
 from slrecon.segment import segment as segment_spots
 from slrecon.wavelength import WavelengthLUT
 from slrecon.geometry import Calibration, load_calibration
-from slrecon.filters import FilterCurves, resolve_filter_set
+from slio.filters import FilterSet, load_filter_set
 from slrecon.reference import ReferencePattern
 from slrecon.identify import Identification, IdentifyOptions
 from slrecon.identify import identify as identify_spots
 from slrecon.metrics import DecodeMetrics, decode_metrics
-from slrecon.io import read_frame
+from slrecon.inputs import read_frame
 from slrecon.decode import DecodeResult, decode_frame, decode_image, write_outputs
 from slrecon.geometry import CalibrationError, save_calibration
 from slrecon.calibrate import (CalibrationInputError, CalibrationWarning, CameraCalibration, Checkerboard,
@@ -68,7 +68,7 @@ from slrecon.reconstruct import ReconstructOptions, Reconstruction, reconstruct_
 
 __all__ = ["colour_vectors", "remove_specular", "smooth", "spectral_angle", "SEGMENT_METHODS", "Segmentation",
            "SegmentationWarning", "segment_spots", "WavelengthLUT", "Calibration", "load_calibration",
-           "FilterCurves", "resolve_filter_set", "ReferencePattern", "Identification", "IdentifyOptions",
+           "FilterSet", "load_filter_set", "ReferencePattern", "Identification", "IdentifyOptions",
            "identify_spots", "DecodeMetrics", "decode_metrics", "read_frame", "DecodeResult", "decode_frame",
            "decode_image", "write_outputs", "CalibrationError", "save_calibration", "CalibrationInputError",
            "CalibrationWarning", "CameraCalibration", "Checkerboard", "PoseSpots", "ProjectorCalibration",

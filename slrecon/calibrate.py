@@ -56,8 +56,9 @@ from scipy.optimize import least_squares
 from scipy.sparse import lil_matrix
 
 from slrecon.decode import decode_frame
+from slio.errors import InputError
 from slrecon.geometry import Calibration, load_calibration
-from slrecon.io import FrameReadError, calibration_from_meta, read_frame
+from slrecon.inputs import FrameFormatError, calibration_from_meta, read_frame
 from slrecon.reference import DEFAULT_PLANE_Z_MM
 
 __all__ = ["CAMERA_MIN_POSES", "Checkerboard", "CameraCalibrationOptions", "BoardPose", "CameraCalibration",
@@ -76,7 +77,7 @@ class CalibrationWarning(UserWarning):
     """A pose or fibre that calibration had to leave out (the message names it)."""
 
 
-class CalibrationInputError(ValueError):
+class CalibrationInputError(InputError):
     """Inputs calibration cannot work with (too few poses or fibres, a bad board); names them."""
 
 
@@ -568,7 +569,7 @@ def _white_image(frame_dir: Path) -> tuple[np.ndarray, dict]:
             return arrays["white_image_dn"].astype(np.float32) - np.float32(black), fd.meta
         if "white_image" in arrays.files:
             return arrays["white_image"].astype(np.float32), fd.meta
-    raise FrameReadError(f"{npz_path}: white_image: missing (a calibration pose needs a white-light image: arrays "
+    raise FrameFormatError(f"{npz_path}: white_image: missing (a calibration pose needs a white-light image: arrays "
                          f"white_image_dn or white_image (slsim render --white-image), or white/ and sl/ frame "
                          f"directories in {frame_dir}; see {meta_path.name})")
 
@@ -583,7 +584,7 @@ def _truth_spots(fd, name: str) -> tuple[PoseSpots, dict[int, float], np.ndarray
     sp = (fd.truth or {}).get("spots") or {}
     need = ("fibre_id", "u_px", "v_px", "status")
     if any(k not in sp for k in need):
-        raise FrameReadError(f"{fd.path / 'arrays.npz'}: spot_{'/'.join(need)}: missing (--truth-correspondences "
+        raise FrameFormatError(f"{fd.path / 'arrays.npz'}: spot_{'/'.join(need)}: missing (--truth-correspondences "
                              f"needs the frame's truth)")
     fid = np.asarray(sp["fibre_id"], dtype=np.int64)
     vis = np.asarray(sp["status"]) == "visible"

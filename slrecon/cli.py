@@ -6,7 +6,7 @@
 
 Reads the frame's ``image_dn`` when present (else ``image``), the filter set named by the frame
 record (``record.filter_set.spec``: rgb, ms8 or a recorded file) unless ``--filters`` is given, and
-the frame's calibration unless ``--calib`` is given. A bare image file (slrecon.io.read_image: a
+the frame's calibration unless ``--calib`` is given. A bare image file (slrecon.inputs.read_image: a
 16-bit PNG/TIFF, a multi-page TIFF of one page per channel, an (H, W, C) .npy or a one-array .npz)
 records neither, so it needs ``--filters`` and ``--calib``; ``--black-level`` is subtracted from it
 (default 0; a frame records its own). Writes DIR/spots.csv, DIR/decode.json (with the paper's
@@ -48,12 +48,13 @@ import sys
 import warnings
 from pathlib import Path
 
-from slrecon.calibrate import (CalibrationInputError, CameraCalibrationOptions, Checkerboard,
-                               ProjectorCalibrationOptions, calibrate_frames, truth_calibration)
-from slrecon.decode import METHOD_ALIASES, DecodeError, decode_frame, write_outputs
-from slrecon.filters import FilterError, resolve_filter_set
-from slrecon.geometry import CalibrationError, load_calibration, save_calibration
-from slrecon.io import IMAGE_SUFFIXES, FrameReadError, read_frame, read_image
+from slio.errors import InputError, OutputExistsError, run_command
+from slio.filters import load_filter_set
+from slrecon.calibrate import (CameraCalibrationOptions, Checkerboard, ProjectorCalibrationOptions, calibrate_frames,
+                               truth_calibration)
+from slrecon.decode import METHOD_ALIASES, decode_frame, write_outputs
+from slrecon.geometry import load_calibration, save_calibration
+from slrecon.inputs import IMAGE_SUFFIXES, read_frame, read_image
 from slrecon.reconstruct import ReconstructOptions, reconstruct_frame, write_reconstruction
 
 __all__ = ["main", "build_parser"]
@@ -141,17 +142,17 @@ def _fmt(x: float) -> str:
 
 def _decode(args) -> str:
     if not args.plane_z_mm > 0:
-        raise ValueError(f"--plane-z-mm: expected a positive depth, got {args.plane_z_mm}")
-    filters = resolve_filter_set(args.filters) if args.filters else None
+        raise InputError(f"--plane-z-mm: expected a positive depth, got {args.plane_z_mm}")
+    filters = load_filter_set(args.filters) if args.filters else None
     calibration = load_calibration(args.calib) if args.calib else None
     if args.frame.suffix.lower() in IMAGE_SUFFIXES and not args.frame.is_dir():
         missing = [opt for opt, value in (("--filters", filters), ("--calib", calibration)) if value is None]
         if missing:
-            raise ValueError(f"{args.frame}: an image file records no filter set or calibration: pass "
+            raise InputError(f"{args.frame}: an image file records no filter set or calibration: pass "
                              f"{' and '.join(missing)}")
         fd = read_image(args.frame, filters, black_level_dn=args.black_level or 0.0)
     elif args.black_level is not None:
-        raise ValueError(f"--black-level: only for an image file ({args.frame} is a frame, which records its own)")
+        raise InputError(f"--black-level: only for an image file ({args.frame} is a frame, which records its own)")
     else:
         fd = read_frame(args.frame, prefer=args.image)
     with warnings.catch_warnings():
@@ -171,13 +172,13 @@ def _decode(args) -> str:
 def _board(args) -> Checkerboard | None:
     if args.board is None:
         if args.square_mm is not None:
-            raise ValueError("--square-mm: needs --board COLSxROWS")
+            raise InputError("--square-mm: needs --board COLSxROWS")
         return None
     parts = args.board.lower().split("x")
     if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
-        raise ValueError(f"--board: expected COLSxROWS inner corners (e.g. 9x6), got {args.board!r}")
+        raise InputError(f"--board: expected COLSxROWS inner corners (e.g. 9x6), got {args.board!r}")
     if args.square_mm is None:
-        raise ValueError("--square-mm: needed with --board")
+        raise InputError("--square-mm: needed with --board")
     return Checkerboard(inner_corners=(int(parts[0]), int(parts[1])), square_mm=args.square_mm,
                         hollow_fraction=args.hollow_fraction)
 
@@ -185,7 +186,7 @@ def _board(args) -> Checkerboard | None:
 def _calibrate(args) -> str:
     board = _board(args)
     decode_cal = load_calibration(args.decode_calib) if args.decode_calib else None
-    filters = resolve_filter_set(args.filters) if args.filters else None
+    filters = load_filter_set(args.filters) if args.filters else None
     popts = ProjectorCalibrationOptions(min_poses=args.min_poses_per_ray,
                                         max_point_residual_mm=args.max_point_residual_mm)
     with warnings.catch_warnings():
@@ -208,11 +209,11 @@ def _calibrate(args) -> str:
 
 def _reconstruct(args) -> str:
     if not args.plane_z_mm > 0:
-        raise ValueError(f"--plane-z-mm: expected a positive depth, got {args.plane_z_mm}")
+        raise InputError(f"--plane-z-mm: expected a positive depth, got {args.plane_z_mm}")
     opts = ReconstructOptions(max_residual_mm=args.max_residual_mm)
     cal = load_calibration(args.calib)
     fd = read_frame(args.frame, prefer=args.image)
-    filters = resolve_filter_set(args.filters) if args.filters else None
+    filters = load_filter_set(args.filters) if args.filters else None
     rec, faces, summary = reconstruct_frame(fd, cal, method=METHOD_ALIASES[args.method], filters=filters,
                                             truth_correspondences=args.truth_correspondences,
                                             plane_z_mm=args.plane_z_mm, options=opts)
@@ -237,17 +238,14 @@ COMMANDS = {"decode": _decode, "calibrate": _calibrate, "reconstruct": _reconstr
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    try:
+
+    def command() -> int:
         if args.out.exists() and not args.force:
-            raise FileExistsError(f"{args.out}: already exists (use --force to replace it)")
-        line = COMMANDS[args.command](args)
-    except (FrameReadError, FilterError, CalibrationError, CalibrationInputError, DecodeError, FileExistsError,
-            ValueError) as exc:
-        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        print(f"slrecon: error: {msg}", file=sys.stderr)
-        return 2
-    print(line)
-    return 0
+            raise OutputExistsError(f"{args.out}: already exists (use --force to replace it)")
+        print(COMMANDS[args.command](args))
+        return 0
+
+    return run_command("slrecon", command)
 
 
 if __name__ == "__main__":

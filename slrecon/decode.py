@@ -2,7 +2,7 @@
 identification (paper Section 2.4), metrics against truth when the frame has it, and outputs.
 
 ``decode_image`` works on any (H, W, C) image with a ``ReferencePattern``; ``decode_frame`` reads
-an slsim frame directory (slrecon.io), builds the reference from its calibration and filter set,
+a frame directory (slrecon.inputs), builds the reference from its calibration and filter set,
 decodes and scores it (slrecon.metrics); ``write_outputs`` writes ``spots.csv``, ``decode.json``
 and ``decode.png`` atomically (a temporary directory renamed into place).
 
@@ -56,13 +56,16 @@ from pathlib import Path
 
 import numpy as np
 
-from slrecon.filters import FilterCurves, filters_from_record
+from slio.atomic import write_dir_atomic
+from slio.errors import InputError
+from slio.filters import FilterSet, filter_set_from_record
+from slio.jsonable import json_ready
 from slrecon.geometry import Calibration
 from slrecon.identify import STAGES, Identification, IdentifyOptions, identify
-from slrecon.io import FrameData, calibration_from_meta, read_frame, write_dir_atomic
+from slrecon.inputs import FrameData, calibration_from_meta, read_frame
 from slrecon.metrics import DecodeMetrics, DetectionMatch, countable_fibres, decode_metrics
 from slrecon._kernels import segment_colour_spread
-from slrecon.preprocess import (_finite, channel_sum, channel_sum_and_block_means, colour_vectors, fit_halos,
+from slrecon.preprocess import (finite_image, channel_sum, channel_sum_and_block_means, colour_vectors, fit_halos,
                                  remove_specular, update_block_means)
 from slrecon.reference import DEFAULT_PLANE_Z_MM, ReferencePattern
 from slrecon.segment import segment
@@ -80,7 +83,7 @@ REAL_NOISE_K = 4.0
 METHOD_ALIASES = {"ncut": "ncut", "fast": "watershed", "watershed": "watershed", "ncut_components": "ncut_components"}
 
 
-class DecodeError(ValueError):
+class DecodeError(InputError):
     """Inputs that do not fit together (channel count vs filters/reference); names the field."""
 
 
@@ -133,12 +136,12 @@ def _spot_colours(image, labels, sums, scale, box):
     return col, sigma
 
 
-#: each filter set's wavelength table (a FilterCurves is not modified after it is built)
+#: each filter set's wavelength table (a FilterSet is not modified after it is built)
 _LUTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
-def _wavelength_lut(filters: FilterCurves) -> WavelengthLUT:
-    """``WavelengthLUT.from_filter_set`` of the filter curves, built once per FilterCurves."""
+def _wavelength_lut(filters: FilterSet) -> WavelengthLUT:
+    """``WavelengthLUT.from_filter_set`` of the filter curves, built once per FilterSet."""
     if filters not in _LUTS:
         _LUTS[filters] = WavelengthLUT.from_filter_set(filters.transmission, filters.wavelength_nm)
     return _LUTS[filters]
@@ -153,7 +156,7 @@ def _halo_info(halo_fraction) -> dict:
 
 
 def decode_image(image: np.ndarray, reference: ReferencePattern, *, channel_scale=None, method: str = "ncut",
-                 filters: FilterCurves | None = None, identify_options: IdentifyOptions | None = None,
+                 filters: FilterSet | None = None, identify_options: IdentifyOptions | None = None,
                  specular: bool = True, min_area_px: int = 12, min_area_fraction: float = 0.1,
                  segment_options: dict | None = None, halo: bool = True) -> DecodeResult:
     """Decode one image (H, W, C) float (linear; black level removed) against ``reference``.
@@ -194,7 +197,7 @@ def decode_image(image: np.ndarray, reference: ReferencePattern, *, channel_scal
 
     s, block_means = read(img)
     if not np.isfinite(s).all():
-        img = _finite(img, where="decode_image", intensity=s)
+        img = finite_image(img, where="decode_image", intensity=s)
         s, block_means = read(img)
     if specular and C >= 3:  # with fewer channels colour cannot tell a highlight from a spot
         img, highlight = remove_specular(img, intensity=s, copy=False, check_finite=False)  # (made finite above)
@@ -255,7 +258,7 @@ def decode_image(image: np.ndarray, reference: ReferencePattern, *, channel_scal
                         image=img, channel_scale=scale, halo_fraction=halo_fraction)
 
 
-def decode_frame(frame, *, method: str = "ncut", filters: FilterCurves | None = None,
+def decode_frame(frame, *, method: str = "ncut", filters: FilterSet | None = None,
                  calibration: Calibration | None = None, plane_z_mm: float = DEFAULT_PLANE_Z_MM,
                  identify_options: IdentifyOptions | None = None, **kwargs) -> DecodeResult:
     """Decode an slsim frame directory (or a FrameData). filters : default the frame record's filter
@@ -269,7 +272,7 @@ def decode_frame(frame, *, method: str = "ncut", filters: FilterCurves | None = 
             calibration = calibration_from_meta(fd.meta, where=where)
         cal_warnings = [str(w.message) for w in caught]
     if filters is None:
-        filters = filters_from_record(fd.record.get("filter_set"), where=f"{where}: record.filter_set")
+        filters = filter_set_from_record(fd.record.get("filter_set"), where=f"{where}: record.filter_set")
     C = fd.image.shape[2]
     if filters.n_channels != C:
         raise DecodeError(f"{filters.source or 'filters'}: {filters.n_channels} channels "
@@ -326,25 +329,13 @@ def _spots_csv(res: DecodeResult) -> str:
     return buf.getvalue()
 
 
-def _json_safe(x):
-    if isinstance(x, dict):
-        return {k: _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    if isinstance(x, (np.floating, float)):
-        return None if not np.isfinite(x) else float(x)
-    if isinstance(x, np.integer):
-        return int(x)
-    return x
-
-
 def decode_summary(res: DecodeResult) -> dict:
     ident = res.identification
     out = {"method": res.method, "channels": list(res.channels), "n_spots": res.n_spots,
            "n_identified": ident.n_identified, "n_seeds": int(np.sum(ident.stage == 1)),
            "dropped_small_spots": res.dropped_small, "timings_s": res.timings_s, **res.info}
     out["metrics"] = res.metrics.to_dict() if res.metrics is not None else None
-    return _json_safe(out)
+    return json_ready(out)
 
 
 def write_outputs(res: DecodeResult, out_dir, *, figure: bool = True) -> Path:

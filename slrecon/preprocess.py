@@ -75,7 +75,7 @@ def channel_sum(image: np.ndarray) -> np.ndarray:
     return (image.reshape(-1, c) @ np.ones(c, dtype=image.dtype)).reshape(h, w).astype(np.float64)
 
 
-def _finite(image: np.ndarray, *, where: str, intensity: np.ndarray | None = None) -> np.ndarray:
+def finite_image(image: np.ndarray, *, where: str, intensity: np.ndarray | None = None) -> np.ndarray:
     """``image`` with NaN/inf replaced by 0 (a copy, with a warning) or ``image`` itself.
     intensity : the image's ``channel_sum`` when the caller has it (tested instead of recomputed)."""
     if image.ndim == 3:  # a NaN/inf makes its pixel's sum one
@@ -91,7 +91,7 @@ def _finite(image: np.ndarray, *, where: str, intensity: np.ndarray | None = Non
     return image
 
 
-def _percentile(a: np.ndarray, q: float) -> float:
+def fast_percentile(a: np.ndarray, q: float) -> float:
     """``np.percentile(a, q)`` (linear interpolation) of a finite array by one partition at the lower
     rank, the next value being the minimum above it: 5x faster for a frame than np.percentile (whose
     two-rank partition costs as much as five). The interpolation is numpy's own."""
@@ -109,7 +109,7 @@ def _lerp(below: float, above: float, t: float) -> float:
     return below + (above - below) * t if t < 0.5 else above - (above - below) * (1.0 - t)
 
 
-def _top_percentile(a: np.ndarray, q: float) -> tuple[float, np.ndarray]:
+def top_percentile(a: np.ndarray, q: float) -> tuple[float, np.ndarray]:
     """(``np.percentile(a, q)``, flat indices of the values >= it) for a high q: only the values
     above a bound from a 1-in-64 subsample are partitioned (the bound leaves >= 4x the needed
     share above it; when it does not, the whole array is). Exact."""
@@ -122,7 +122,7 @@ def _top_percentile(a: np.ndarray, q: float) -> tuple[float, np.ndarray]:
     r = max(sub.size - 1 - 4 * (need // 64 + 1) - 8, 0)
     cand = np.flatnonzero(flat >= np.partition(sub, r)[r]) if sub.size else np.zeros(0, np.int64)
     if cand.size < need:  # the bound was too high: everything below it is ranked as well
-        threshold = _percentile(flat, q)
+        threshold = fast_percentile(flat, q)
         return threshold, np.flatnonzero(flat >= threshold)
     values = flat[cand]
     rank = lo - (n - cand.size)  # every value outside ``cand`` ranks below every value in it
@@ -132,7 +132,7 @@ def _top_percentile(a: np.ndarray, q: float) -> tuple[float, np.ndarray]:
     return threshold, cand[values >= threshold]
 
 
-def _blur(image: np.ndarray, sigma: float, ksize: int) -> np.ndarray:
+def blur(image: np.ndarray, sigma: float, ksize: int) -> np.ndarray:
     """Gaussian blur of an (H, W, C) or (H, W) array with OpenCV, same shape and dtype."""
     if image.ndim == 2:
         return cv2.GaussianBlur(image, (ksize, ksize), sigma, borderType=cv2.BORDER_REFLECT_101)
@@ -151,7 +151,7 @@ def smooth(image: np.ndarray, *, sigma: float = 1.0, ksize: int = 7) -> np.ndarr
     kernel width, pixels. Borders: reflected without repeating the edge pixel (OpenCV
     BORDER_REFLECT_101). Returns (H, W, C), same dtype. NaN/inf are replaced by 0 (with a warning).
     """
-    image = _finite(check_image(image), where="smooth")
+    image = finite_image(check_image(image), where="smooth")
     if not sigma >= 0:
         raise ValueError(f"smooth: sigma must be >= 0 pixels, got {sigma}")
     if ksize < 1 or ksize % 2 != 1:
@@ -159,7 +159,7 @@ def smooth(image: np.ndarray, *, sigma: float = 1.0, ksize: int = 7) -> np.ndarr
     if sigma == 0:
         return image.copy()
     work = image if image.dtype in (np.float32, np.float64) else image.astype(np.float32)
-    return _blur(work, float(sigma), int(ksize)).astype(image.dtype, copy=False)
+    return blur(work, float(sigma), int(ksize)).astype(image.dtype, copy=False)
 
 
 def colour_vectors(image: np.ndarray) -> np.ndarray:
@@ -277,10 +277,10 @@ def remove_specular(image: np.ndarray, *, threshold: float | None = None, dilati
     image = check_image(image)
     if dilation_px < 0:
         raise ValueError(f"remove_specular: dilation_px must be >= 0, got {dilation_px}")
-    finite = _finite(image, where="remove_specular", intensity=intensity) if check_finite else image
+    finite = finite_image(image, where="remove_specular", intensity=intensity) if check_finite else image
     s = intensity if intensity is not None and finite is image else channel_sum(finite)
     if threshold is None:
-        threshold, bright = _top_percentile(s, DEFAULT_HIGHLIGHT_PERCENTILE)
+        threshold, bright = top_percentile(s, DEFAULT_HIGHLIGHT_PERCENTILE)
     else:
         bright = np.flatnonzero(s >= threshold)
     bright = bright[s.ravel()[bright] > 0]
@@ -352,7 +352,7 @@ class SpotHalos:
             return np.where(own > 0, np.linalg.norm(self.halo, axis=1) / own, np.inf)
 
 
-def _medians(a: np.ndarray, *, overwrite: bool = False) -> np.ndarray:
+def row_medians(a: np.ndarray, *, overwrite: bool = False) -> np.ndarray:
     """``np.median(a, axis=-1)`` of a finite (..., n) array, n >= 1, by one partition at the lower
     middle (np.median's two-rank partition costs ~5x as much); the mean of the two middle values
     for even n, as numpy computes it. Row by row: np.partition along an axis of a few long rows
@@ -391,7 +391,7 @@ def _robust_lstsq(D: np.ndarray, y: np.ndarray, passes: int = 2) -> np.ndarray:
         if k == passes - 1:
             break
         res = np.abs(y - np.matmul(D, x[:, :, None])[:, :, 0])
-        out = res > 3.0 * 1.4826 * _medians(res)[:, None] + 1e-300  # (C, G) rejected rows
+        out = res > 3.0 * 1.4826 * row_medians(res)[:, None] + 1e-300  # (C, G) rejected rows
         A, r = A_all.copy(), r_all.copy()
         for c in range(C):
             Dc = D[c][out[c]]
@@ -436,7 +436,7 @@ def spot_halos(image: np.ndarray, labels: np.ndarray, centres_px, **model) -> Sp
     without subsurface scattering the gaps are dark, tau ~ 0 and ``own`` = the segment sums. Fewer
     than 2 spots, or fewer gap blocks than 4 x n_knots: no model (halo 0, background 0).
     """
-    image = _finite(check_image(image), where="spot_halos")
+    image = finite_image(check_image(image), where="spot_halos")
     labels = np.asarray(labels)
     uv = np.asarray(centres_px, dtype=np.float64).reshape(-1, 2)
     sums, area = segment_sums(image, labels, len(uv))
@@ -513,7 +513,7 @@ def fit_halos(image: np.ndarray, labels: np.ndarray, uv: np.ndarray, sums: np.nd
     nearest, gaps, gap_rows, gap_spot, b, t = gap_pairs(np.ascontiguousarray(uv, np.float64), knots, int(block_px),
                                                         nv, nu, bool(checkerboard))
     far = np.flatnonzero(nearest >= knots[-1])  # (a block left out has nearest NaN: neither far nor a gap)
-    background = _medians(np.take(means, far, axis=1), overwrite=True) if far.size >= 4 * B else np.zeros(C)
+    background = row_medians(np.take(means, far, axis=1), overwrite=True) if far.size >= 4 * B else np.zeros(C)
     n_gap = gaps.size
     if n_gap < 4 * B:
         return empty

@@ -34,8 +34,11 @@ import numpy as np
 from scipy.spatial import Delaunay, QhullError
 
 from slrecon.decode import decode_frame
-from slrecon.geometry import Calibration, _json_ready
-from slrecon.io import FrameData, FrameReadError, read_frame, write_dir_atomic
+from slio.atomic import write_dir_atomic
+from slio.errors import InputError
+from slio.jsonable import json_ready
+from slrecon.geometry import Calibration
+from slrecon.inputs import FrameData, FrameFormatError, read_frame
 from slrecon.reference import DEFAULT_PLANE_Z_MM
 
 __all__ = ["ReconstructOptions", "Reconstruction", "SurfaceError", "REJECT_REASONS", "triangulate_spots",
@@ -61,11 +64,11 @@ class ReconstructOptions:
 
     def __post_init__(self):
         if not self.max_residual_mm > 0:
-            raise ValueError(f"ReconstructOptions.max_residual_mm: expected > 0, got {self.max_residual_mm}")
+            raise InputError(f"ReconstructOptions.max_residual_mm: expected > 0, got {self.max_residual_mm}")
         if not self.min_range_mm >= 0:
-            raise ValueError(f"ReconstructOptions.min_range_mm: expected >= 0, got {self.min_range_mm}")
+            raise InputError(f"ReconstructOptions.min_range_mm: expected >= 0, got {self.min_range_mm}")
         if self.mesh_max_edge_factor is not None and not self.mesh_max_edge_factor > 1:
-            raise ValueError(f"ReconstructOptions.mesh_max_edge_factor: expected > 1, got {self.mesh_max_edge_factor}")
+            raise InputError(f"ReconstructOptions.mesh_max_edge_factor: expected > 1, got {self.mesh_max_edge_factor}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -221,7 +224,7 @@ def reconstruct_frame(frame, calibration: Calibration, *, method: str = "ncut", 
     if truth_correspondences:
         sp = (fd.truth or {}).get("spots") or {}
         if any(k not in sp for k in ("fibre_id", "u_px", "v_px", "status")):
-            raise FrameReadError(f"{fd.path / 'arrays.npz'}: spot_fibre_id/u_px/v_px/status: missing "
+            raise FrameFormatError(f"{fd.path / 'arrays.npz'}: spot_fibre_id/u_px/v_px/status: missing "
                                  f"(--truth-correspondences needs the frame's truth)")
         vis = np.asarray(sp["status"]) == "visible"
         uv = np.stack([sp["u_px"], sp["v_px"]], axis=1).astype(np.float64)[vis]
@@ -242,7 +245,7 @@ def reconstruct_frame(frame, calibration: Calibration, *, method: str = "ncut", 
     summary["options"] = asdict(opts)
     scene = fd.path / "scene.ply"
     summary["surface_error_mm"] = asdict(surface_error(rec.points_mm, scene)) if scene.is_file() else None
-    return rec, faces, _json_ready(summary)
+    return rec, faces, json_ready(summary)
 
 
 def write_reconstruction(rec: Reconstruction, out_dir, *, summary: dict | None = None, faces=None,
@@ -253,7 +256,7 @@ def write_reconstruction(rec: Reconstruction, out_dir, *, summary: dict | None =
         (tmp / "points.csv").write_text(points_csv(rec))
         if faces is not None:
             (tmp / "mesh.ply").write_text(ply_text(rec.points_mm, rec.fibre_id, rec.residual_mm, faces))
-        s = summary if summary is not None else _json_ready({**rec.counts(), "residual_mm": _stats(rec.residual_mm)})
+        s = summary if summary is not None else json_ready({**rec.counts(), "residual_mm": _stats(rec.residual_mm)})
         (tmp / "reconstruct.json").write_text(json.dumps(s, indent=1) + "\n")
 
     return write_dir_atomic(out_dir, writer, overwrite=overwrite)

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from slrecon.filters import FilterCurves
+from slio.filters import FilterSet
 from slrecon.geometry import Calibration
 from slrecon.preprocess import colour_vectors
 
@@ -69,7 +69,7 @@ class ReferencePattern:
         return np.all(np.isfinite(self.uv_px), axis=1) & np.any(self.colour != 0, axis=1)
 
     @classmethod
-    def from_calibration(cls, calibration: Calibration | dict, filters: FilterCurves, *,
+    def from_calibration(cls, calibration: Calibration | dict, filters: FilterSet, *,
                          plane_z_mm: float = DEFAULT_PLANE_Z_MM, wavelength_nm=None) -> ReferencePattern:
         """Positions from the calibration, colours from the filter curves at each fibre's centre
         wavelength (``wavelength_nm`` (F,), default the calibration's ``centre_wavelength_nm``)."""
@@ -89,7 +89,7 @@ class ReferencePattern:
     @classmethod
     def from_labelled_image(cls, calibration: Calibration | dict, image: np.ndarray, label: np.ndarray, *,
                             channel_scale=None, plane_z_mm: float = DEFAULT_PLANE_Z_MM, min_pixels: int = 3,
-                            filters: FilterCurves | None = None) -> ReferencePattern:
+                            filters: FilterSet | None = None) -> ReferencePattern:
         """The paper's labelled reference image: colour vectors measured on it.
 
         image : (H, W, C) linear image of the pattern (e.g. a plane frame's ``image`` or its

@@ -62,7 +62,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import splu
 from slrecon._kernels import (h_maxima_mask, regions_rising_to, row_differences, segment_measures, spot_mask,
                               watershed_4)
-from slrecon.preprocess import _blur, _finite, _medians, channel_sum, check_image, colour_vectors
+from slrecon.preprocess import blur, finite_image, row_medians, channel_sum, check_image, colour_vectors
 
 __all__ = ["Segmentation", "SegmentationWarning", "SEGMENT_METHODS", "segment", "segment_ncut",
            "segment_ncut_components", "segment_watershed", "find_foreground", "Foreground",
@@ -228,17 +228,17 @@ def find_foreground(image: np.ndarray, *, smooth_sigma: float = 1.0, ksize: int 
         raise ValueError(f"{where}: intensity has shape {intensity.shape}, the image {image.shape}")
     s_raw = channel_sum(img) if intensity is None else np.asarray(intensity, dtype=np.float64)
     if not np.isfinite(s_raw).all():  # a NaN/inf in any channel makes the sum non-finite: cheap test
-        img = _finite(img, where=where)
+        img = finite_image(img, where=where)
         s_raw = channel_sum(img)
     step = max(1, int(np.sqrt(s_raw.size / 65536)))  # a ~64k-pixel subsample is plenty for medians
     gain = _smoothing_gain(smooth_sigma, ksize)
     noise, noise_clipped = (x * gain for x in _noise_sigmas(s_raw, step))  # of s, and of s clipped at 0
     s_full = np.maximum(s_raw, 0.0)  # a new array: the caller's intensity is not modified
-    s_sm = _blur(s_full, smooth_sigma, ksize) if smooth_sigma > 0 else s_full.copy()
+    s_sm = blur(s_full, smooth_sigma, ksize) if smooth_sigma > 0 else s_full.copy()
     sub = s_sm[::step, ::step].flatten()  # a copy: reordered by the median in place (order does not matter)
-    background = float(_medians(sub, overwrite=True))
+    background = float(row_medians(sub, overwrite=True))
     if real_noise_k is not None:
-        real = 1.4826 * float(_medians(np.abs(sub - background), overwrite=True))
+        real = 1.4826 * float(row_medians(np.abs(sub - background), overwrite=True))
         if noise_clipped > 0 and np.isfinite(real):
             noise_k = max(noise_k, real_noise_k * real / noise_clipped)
     top = float(s_sm.max())
@@ -658,7 +658,7 @@ def _small_grid(fg: Foreground, *, smooth_sigma: float, ksize: int) -> tuple[np.
     blocks (= cv2.resize by 0.5 with INTER_AREA). Mask: a block is in when any of its 4 pixels is,
     so every full-resolution mask pixel has a block to take its label from.
     """
-    img = _blur(fg.image, smooth_sigma, ksize) if smooth_sigma > 0 else fg.image
+    img = blur(fg.image, smooth_sigma, ksize) if smooth_sigma > 0 else fg.image
     h, w = fg.mask.shape
     ph, pw = h + h % 2, w + w % 2
     pad = np.zeros((ph, pw, img.shape[2]))

@@ -4,7 +4,7 @@ For tests and quick experiments of identification: ``probe_calibration`` builds 
 shaped like an slsim frame's (camera K and distortion, projector centre, 127 ray directions on a
 hexagonal lattice with a random fibre order, each fibre's wavelength), and ``spots_on_plane`` /
 ``spots_on_sphere`` give where the rays hit a surface and where those points appear in the image.
-Colours come from any ``FilterCurves`` (``FilterCurves.response``). Conventions as
+Colours come from any ``FilterSet`` (``FilterSet.response``). Conventions as
 slrecon.geometry (camera frame, x right, y down, z forward, mm).
 """
 from __future__ import annotations

@@ -1,13 +1,14 @@
 """slsim: physically based simulator of the multispectral structured-light endoscope.
 
 Stages, one module each: ``spectra`` (cited data) -> ``projector`` (probe physics) -> ``scene``
-(shapes, rig) -> ``filters`` / ``camera`` -> ``render`` (Mitsuba 3) and ``truth`` (ray casting)
--> ``pipeline`` (a labelled frame) -> ``frame`` (on disk) -> ``sweep`` / ``dataset`` (many frames,
-a Zarr store: ``slsim.open_dataset``). Importing slsim only points drjit at a
-working libLLVM (``backend.configure_llvm``); no Mitsuba variant is chosen until one is needed.
+(shapes, rig) -> ``camera`` / ``sensor`` -> ``render`` (Mitsuba 3) and ``truth`` (ray casting)
+-> ``spec`` (what determines a frame) -> ``pipeline`` (a labelled frame, written with slio.frame)
+-> ``sweep`` / ``dataset`` (many frames, a Zarr store: ``slsim.open_dataset``). Importing slsim
+only points drjit at a working libLLVM (``backend.configure_llvm``); no Mitsuba variant is chosen
+until one is needed.
 """
+from slio.frame import Frame, load_frame
 from slsim import backend as _backend
-from slsim.frame import Frame, load_frame
 
 _backend.configure_llvm()
 

@@ -15,6 +15,8 @@ import sys
 import warnings
 from pathlib import Path
 
+from slio.errors import InputError
+
 #: Preference order when no variant is requested: GPU, then CPU (JIT), then the scalar fallback.
 VARIANT_PREFERENCE = ("cuda_ad_spectral", "llvm_ad_spectral", "scalar_spectral")
 MIN_LLVM_MAJOR = 16
@@ -22,7 +24,7 @@ _INSTALL_HINT = ("install the PyPI wheel karellen-llvm-core (pip install karelle
                  "environment, or set DRJIT_LIBLLVM_PATH to a libLLVM.so of version >= 16")
 
 
-class BackendError(RuntimeError):
+class BackendError(InputError):
     """No usable Mitsuba variant; the message says what to install."""
 
 

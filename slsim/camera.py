@@ -20,7 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from slsim.config import ConfigError, check_keys, read_toml
+from slio.errors import InputError
+from slio.validate import ConfigError, check_keys, read_toml
 
 #: Named cameras: ``cameras/NAME.toml`` with [provenance], [geometry] (this module) and [sensor] tables.
 CAMERAS_DIR = Path(__file__).resolve().parents[1] / "cameras"
@@ -173,5 +174,5 @@ def load_camera_geometry(spec: str, **overrides) -> CameraConfig:
     check_keys(table, source=str(path), section="geometry", required=(), optional=names)
     try:
         return CameraConfig(**{**table, **overrides})
-    except ConfigError as exc:
+    except InputError as exc:
         raise ConfigError(f"{path}: {exc}") from exc

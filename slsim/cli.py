@@ -1,35 +1,30 @@
-"""Command line: ``slsim render SCENE.toml --camera rgb|ms8|FILTERS.toml --spp N --seed S --out DIR``,
-``slsim rerender FRAME --out DIR``, ``slsim dataset SWEEP.toml --out STORE`` and ``slsim dataset verify STORE``.
+"""Command line: ``slsim render``, ``slsim rerender``, ``slsim calibration-set``, ``slsim dataset render``
+and ``slsim dataset verify``.
 
-Errors in the input print one line ``slsim: error: <file>: <field>: ...`` and exit with status 2;
-no output directory is created unless the frame is complete.
+    slsim render SCENE.toml --camera rgb|ms8|equal:N[:FWHM_NM]|FILTERS.toml|CURVES.csv --out DIR
+                 [--spp N] [--seed S] [--sensor NAME|CAMERA.toml] [--probe NAME|PROBE.toml] ...
+    slsim rerender FRAME_DIR --out DIR
+    slsim calibration-set --out DIR [--poses 8] [--field-poses 8] [--camera ms8] [--sensor ...]
+    slsim dataset render SWEEP.toml --out STORE [--workers N] [--scheduler local-dask|tcp://...] [--resume]
+    slsim dataset verify STORE
+
+Every command builds a frame specification (slsim.spec.frame_spec) and nothing else. Errors in the
+input print one line ``slsim: error: <file>: <field>: ...`` and exit with status 2 (slio.errors);
+no output directory is created unless the frame is complete. ``slsim dataset SWEEP.toml`` (the
+spelling before ``dataset render``) still works, with a deprecation message.
 """
 from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
-from slsim.backend import BackendError
-from slsim.config import ConfigError
-from slsim.frame import FrameFormatError, load_frame
+from slio.errors import OutputExistsError, run_command
+from slio.frame import load_frame
+from slio.progress import ProgressLine
+from slio.validate import ConfigError
 
-
-class ProgressBar:
-    """One self-overwriting line on stderr: ``[#####-----]  50%  rendering rows ...  1.2 s``."""
-
-    def __init__(self, stream=sys.stderr, width: int = 30):
-        self.stream, self.width, self.start = stream, width, time.monotonic()
-
-    def __call__(self, fraction: float, message: str) -> None:
-        filled = int(round(self.width * fraction))
-        elapsed = time.monotonic() - self.start
-        self.stream.write(f"\r[{'#' * filled}{'-' * (self.width - filled)}] {100 * fraction:3.0f}%  "
-                          f"{message:<40.40} {elapsed:6.1f} s")
-        if fraction >= 1.0:
-            self.stream.write("\n")
-        self.stream.flush()
+DATASET_COMMANDS = ("render", "verify")
 
 
 def _int_at_least(minimum: int):
@@ -66,6 +61,9 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--sensor", default=None,
                    help="camera sensor model: a name in cameras/ (e.g. icx204_endoscope) or a TOML file; "
                         "default: none (noise-free radiance only)")
+    r.add_argument("--probe", default=None,
+                   help="the probe: a name in probes/ (e.g. paper) or a probe TOML file (any ProjectorConfig field: "
+                        "permutation seed, measured fibre map, damaged fibres, ...); default: the paper's probe")
     r.add_argument("--exposure-ms", type=float, default=None,
                    help="exposure per frame in ms (default: auto-exposure below saturation)")
     r.add_argument("--illumination", choices=("sl", "white", "sl+white"), default="sl",
@@ -84,6 +82,7 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("--camera", default="ms8", help="rgb, ms8, equal:N[:FWHM_NM], or a filter set file")
     c.add_argument("--sensor", default="icx204_endoscope",
                    help="camera sensor model (default icx204_endoscope: realistic noise); 'none' for radiance only")
+    c.add_argument("--probe", default=None, help="the probe: a name in probes/ or a probe TOML file")
     c.add_argument("--spp", type=_int_at_least(1), default=8, help="samples per pixel (default 8)")
     c.add_argument("--seed", type=_int_at_least(0), default=0, help="random seed of pose 0 (pose i: seed + i)")
     c.add_argument("--scene", type=Path, default=None, help="calibration scene (default scenes/calibration.toml)")
@@ -91,98 +90,87 @@ def _parser() -> argparse.ArgumentParser:
     rr.add_argument("frame", type=Path, help="frame directory written by 'slsim render'")
     rr.add_argument("--out", type=Path, required=True)
     rr.add_argument("--force", action="store_true")
-    d = sub.add_parser("dataset", help="render a sweep into a labelled Zarr dataset (or: slsim dataset verify STORE)",
-                       epilog="slsim dataset verify STORE: recompute every checksum; exit 1 naming missing or "
-                              "mismatched frames")
-    d.add_argument("sweep", type=Path, help="sweep TOML file (see sweeps/)")
-    d.add_argument("--out", type=Path, required=True, help="dataset store (a Zarr v3 directory)")
-    d.add_argument("--workers", type=_int_at_least(1), default=1, help="worker processes (default 1)")
-    d.add_argument("--threads-per-worker", type=_int_at_least(1), default=None,
-                   help="render threads per worker (default: cores / workers; on a remote cluster, all)")
-    d.add_argument("--scheduler", default=None,
-                   help="'local-dask' (a dask.distributed LocalCluster of --workers workers) or the address "
-                        "of an existing Dask scheduler (tcp://host:8786); default: a local process pool")
-    d.add_argument("--resume", action="store_true", help="render only the frames the store lacks (or that failed)")
-    d.add_argument("--force", action="store_true", help="replace an existing store")
+    d = sub.add_parser("dataset", help="labelled Zarr datasets: 'dataset render' a sweep, 'dataset verify' a store")
+    dsub = d.add_subparsers(dest="dataset_command", required=True)
+    dr = dsub.add_parser("render", help="render a sweep into a labelled Zarr dataset")
+    dr.add_argument("sweep", type=Path, help="sweep TOML file (see sweeps/)")
+    dr.add_argument("--out", type=Path, required=True, help="dataset store (a Zarr v3 directory)")
+    dr.add_argument("--workers", type=_int_at_least(1), default=1, help="worker processes (default 1)")
+    dr.add_argument("--threads-per-worker", type=_int_at_least(1), default=None,
+                    help="render threads per worker (default: cores / workers; on a remote cluster, all)")
+    dr.add_argument("--scheduler", default=None,
+                    help="'local-dask' (a dask.distributed LocalCluster of --workers workers) or the address "
+                         "of an existing Dask scheduler (tcp://host:8786); default: a local process pool")
+    dr.add_argument("--resume", action="store_true", help="render only the frames the store lacks (or that failed)")
+    dr.add_argument("--force", action="store_true", help="replace an existing store")
+    dv = dsub.add_parser("verify", help="recompute every checksum of a store; exit 1 naming missing or "
+                                        "mismatched frames")
+    dv.add_argument("store", type=Path, help="dataset store written by 'slsim dataset render'")
     return parser
 
 
-def _verify_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="slsim dataset verify",
-                                     description="check every frame of a dataset store against its checksums")
-    parser.add_argument("store", type=Path, help="dataset store written by 'slsim dataset'")
-    return parser
+def _check_out(out: Path, force: bool) -> None:
+    if out.exists() and not force:
+        raise OutputExistsError(f"{out}: output directory already exists (use --force to replace it)")
 
 
 def _render(args: argparse.Namespace) -> None:
-    from slsim.camera import CameraConfig, load_camera_geometry
-    from slsim.filters import load_filter_set
     from slsim.pipeline import make_frame, write_frame
-    from slsim.projector import Projector
-    from slsim.scene import load_scene
-    from slsim.sensor import load_sensor
     from slsim.settings import CaptureSettings, RenderSettings
+    from slsim.spec import frame_spec
 
-    if args.out.exists() and not args.force:
-        raise ConfigError(f"{args.out}: output directory already exists (use --force to replace it)")
-    scene = load_scene(args.scene)
-    filter_set = load_filter_set(args.camera)
-    size = {k: v for k, v in (("width_px", args.width), ("height_px", args.height)) if v is not None}
-    camera = load_camera_geometry(args.sensor, **size) if args.sensor else CameraConfig(**size)
-    settings = RenderSettings(spp=args.spp, seed=args.seed, spectral_sampling=args.estimator,
-                              illumination=args.illumination)
-    sensor = None if args.sensor is None else load_sensor(args.sensor)
+    _check_out(args.out, args.force)
     if args.exposure_ms is not None and not args.exposure_ms > 0:
         raise ConfigError(f"--exposure-ms: expected a positive number, got {args.exposure_ms}")
-    frame = make_frame(scene, camera, filter_set, Projector(), settings, capture=CaptureSettings(mode=args.capture),
-                       sensor=sensor, exposure_s=None if args.exposure_ms is None else args.exposure_ms * 1e-3,
-                       variant=args.variant, white_image=args.white_image, progress=ProgressBar())
-    write_frame(frame, args.out, overwrite=args.force, scene=scene, peak_wavelength_nm=filter_set.peak_wavelength_nm)
-    n_visible = int(frame.visible.sum())
-    print(f"wrote {args.out}: {camera.width_px}x{camera.height_px}, {filter_set.n_channels} channels "
-          f"({', '.join(filter_set.names)}), {n_visible}/127 spots visible; "
+    spec = frame_spec(args.scene, camera=args.camera, sensor=args.sensor, width_px=args.width, height_px=args.height,
+                      probe=args.probe, capture=CaptureSettings(mode=args.capture),
+                      render=RenderSettings(spp=args.spp, seed=args.seed, spectral_sampling=args.estimator,
+                                            illumination=args.illumination),
+                      exposure_s=None if args.exposure_ms is None else args.exposure_ms * 1e-3,
+                      white_image=args.white_image)
+    frame = make_frame(spec, variant=args.variant, progress=ProgressLine())
+    write_frame(frame, args.out, overwrite=args.force)
+    print(f"wrote {args.out}: {spec.camera.width_px}x{spec.camera.height_px}, {len(frame.channels)} channels "
+          f"({', '.join(frame.channels)}), {int(frame.visible.sum())}/127 spots visible; "
           f"picture {args.out / 'preview.png'}, labels {args.out / 'labels.png'}")
 
 
 def _calibration_set(args: argparse.Namespace) -> None:
-    from slsim.camera import CameraConfig, load_camera_geometry
-    from slsim.filters import load_filter_set
     from slsim.pipeline import CALIBRATION_SCENE, render_calibration_set
-    from slsim.sensor import load_sensor
     from slsim.settings import RenderSettings
+    from slsim.spec import frame_spec
 
-    with_sensor = args.sensor.lower() != "none"
-    camera = load_camera_geometry(args.sensor) if with_sensor else CameraConfig()
-    filter_set = load_filter_set(args.camera)
-    poses = render_calibration_set(args.out, camera=camera, filter_set=filter_set, n_poses=args.poses,
-                                   n_field_poses=args.field_poses,
-                                   settings=RenderSettings(spp=args.spp, seed=args.seed),
-                                   sensor=load_sensor(args.sensor) if with_sensor else None,
-                                   scene_file=args.scene or CALIBRATION_SCENE, progress=ProgressBar())
+    scene = args.scene or CALIBRATION_SCENE
+    base = frame_spec(scene, camera=args.camera, sensor=args.sensor, probe=args.probe,
+                      render=RenderSettings(spp=args.spp, seed=args.seed))
+    poses = render_calibration_set(args.out, base, n_poses=args.poses, n_field_poses=args.field_poses,
+                                   scene_file=scene, progress=ProgressLine())
     print(f"wrote {len(poses)} poses in {args.out} (calibrate with: slrecon calibrate {args.out}/pose* --out "
           f"calib.json)")
 
 
 def _rerender(args: argparse.Namespace) -> None:
     from slsim.pipeline import render_record, write_frame
-    from slsim.scene import scene_from_dict
 
-    if args.out.exists() and not args.force:
-        raise ConfigError(f"{args.out}: output directory already exists (use --force to replace it)")
-    record = load_frame(args.frame).record
-    frame = render_record(record, progress=ProgressBar())
-    write_frame(frame, args.out, overwrite=args.force, scene=scene_from_dict(record["scene"]))
+    _check_out(args.out, args.force)
+    frame = render_record(load_frame(args.frame).record, progress=ProgressLine())
+    write_frame(frame, args.out, overwrite=args.force)
     print(f"wrote {args.out}")
 
 
-def _dataset(args: argparse.Namespace) -> int:
-    from slsim.dataset import ProgressLine, run_sweep
+def _dataset_render(args: argparse.Namespace) -> int:
+    from slsim.dataset import run_sweep
     from slsim.sweep import load_sweep
 
     sweep = load_sweep(args.sweep)
-    summary = run_sweep(sweep, args.out, workers=args.workers, scheduler=args.scheduler,
-                        threads_per_worker=args.threads_per_worker, resume=args.resume, force=args.force,
-                        progress=ProgressLine())
+    try:
+        summary = run_sweep(sweep, args.out, workers=args.workers, scheduler=args.scheduler,
+                            threads_per_worker=args.threads_per_worker, resume=args.resume, force=args.force,
+                            progress=ProgressLine())
+    except KeyboardInterrupt:
+        print(f"\nslsim: interrupted: {args.out}: the complete frames are kept; run the same command with "
+              f"--resume to render the rest", file=sys.stderr)
+        return 130
     rate = summary.rendered / summary.seconds if summary.seconds > 0 else 0.0
     print(f"{args.out}: {summary.complete}/{summary.frames_total} frames complete, {len(summary.failed)} failed, "
           f"{len(summary.missing)} missing; this run: {summary.rendered} frames in {summary.seconds:.1f} s "
@@ -195,15 +183,10 @@ def _dataset(args: argparse.Namespace) -> int:
     return 1 if summary.interrupted or summary.failed or summary.missing else 0
 
 
-def _verify(argv: list[str]) -> int:
+def _dataset_verify(args: argparse.Namespace) -> int:
     from slsim.dataset import verify
 
-    args = _verify_parser().parse_args(argv)
-    try:
-        report = verify(args.store)
-    except ConfigError as exc:
-        print(f"slsim: error: {exc}", file=sys.stderr)
-        return 2
+    report = verify(args.store)
     for name, problem in report.mismatched.items():
         print(f"{args.store}: frame {name}: {problem}", file=sys.stderr)
     if report.missing:
@@ -218,25 +201,24 @@ def _verify(argv: list[str]) -> int:
     return 0 if report.ok else 1
 
 
+COMMANDS = {"render": _render, "rerender": _rerender, "calibration-set": _calibration_set,
+            ("dataset", "render"): _dataset_render, ("dataset", "verify"): _dataset_verify}
+
+
+def _legacy_dataset_spelling(argv: list[str]) -> list[str]:
+    """``slsim dataset SWEEP ...`` (before ``dataset render``) -> ``slsim dataset render SWEEP ...``."""
+    if len(argv) >= 2 and argv[0] == "dataset" and argv[1] not in (*DATASET_COMMANDS, "-h", "--help"):
+        print("slsim: 'slsim dataset SWEEP.toml' is deprecated: use 'slsim dataset render SWEEP.toml'",
+              file=sys.stderr)
+        return ["dataset", "render", *argv[1:]]
+    return argv
+
+
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
-    if argv[:2] == ["dataset", "verify"]:
-        return _verify(argv[2:])
+    argv = _legacy_dataset_spelling(sys.argv[1:] if argv is None else list(argv))
     args = _parser().parse_args(argv)
-    try:
-        if args.command == "dataset":
-            return _dataset(args)
-        {"render": _render, "rerender": _rerender, "calibration-set": _calibration_set}[args.command](args)
-    except (ConfigError, BackendError, FrameFormatError, FileExistsError) as exc:
-        print(f"slsim: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        if args.command != "dataset":
-            raise
-        print(f"\nslsim: interrupted: {args.out}: the complete frames are kept; run the same command with "
-              f"--resume to render the rest", file=sys.stderr)
-        return 130
-    return 0
+    key = (args.command, args.dataset_command) if args.command == "dataset" else args.command
+    return run_command("slsim", lambda: COMMANDS[key](args))
 
 
 if __name__ == "__main__":

@@ -7,6 +7,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from slio.filters import FilterError, FilterSet
+from slio.filters import resample as _resample_rows
+
 WAVELENGTH_MIN_NM = 380.0
 WAVELENGTH_MAX_NM = 780.0
 WAVELENGTH_STEP_NM = 0.1
@@ -17,10 +20,19 @@ WAVELENGTH_GRID_NM = np.round(
 
 def resample(wavelength_nm: np.ndarray, values: np.ndarray) -> np.ndarray:
     """Linear interpolation of ``values`` (..., N) given at ``wavelength_nm`` (N,) onto the grid; zero outside."""
-    values = np.asarray(values, dtype=np.float64)
-    flat = values.reshape(-1, values.shape[-1])
-    out = np.stack([np.interp(WAVELENGTH_GRID_NM, wavelength_nm, row, left=0.0, right=0.0) for row in flat])
-    return out.reshape(values.shape[:-1] + (WAVELENGTH_GRID_NM.size,))
+    return _resample_rows(values, wavelength_nm, WAVELENGTH_GRID_NM)
+
+
+def on_grid(filter_set: FilterSet) -> FilterSet:
+    """``filter_set`` tabulated on the grid, as the renderer and the sensor model take it (itself when it
+    already is). Every channel must peak inside the rendered range."""
+    if filter_set.wavelength_nm is WAVELENGTH_GRID_NM:
+        return filter_set
+    for name, peak_nm in zip(filter_set.names, filter_set.peak_wavelength_nm, strict=True):
+        if not WAVELENGTH_MIN_NM <= peak_nm <= WAVELENGTH_MAX_NM:
+            raise FilterError(f"{filter_set.spec}: channel {name!r}: peaks at {peak_nm:g} nm, outside the rendered "
+                              f"range {WAVELENGTH_MIN_NM:g}-{WAVELENGTH_MAX_NM:g} nm")
+    return filter_set.resampled(WAVELENGTH_GRID_NM)
 
 
 def integrate(values_on_grid: np.ndarray) -> np.ndarray:

@@ -1,35 +1,41 @@
-"""One labelled frame from configs: render (Mitsuba) + truth (ray casting) + calibration + record.
+"""One labelled frame from its specification: render (Mitsuba) + truth (ray casting) + calibration + record.
 
-The record stored in every frame holds everything needed to render it again bit for bit:
-``render_record(frame.record)`` reproduces ``frame.image`` exactly (same variant and versions).
+``make_frame(spec)`` renders a ``slsim.spec.FrameSpec``. The record stored in every frame is the
+spec plus the Mitsuba variant and the versions: ``render_record(frame.record)`` reproduces
+``frame.image`` exactly (same variant and versions). ``write_frame`` saves a frame with its
+previews and ground-truth mesh (slio.frame: atomically).
 """
 from __future__ import annotations
 
 import hashlib
 import platform
-import tempfile
-from dataclasses import asdict, replace
+from dataclasses import replace
+from functools import lru_cache
 from importlib import metadata
 from pathlib import Path
 
 import numpy as np
 
+from slio.filters import filter_set_from_record
+from slio.frame import ELECTRON_UNITS, RADIANCE_UNITS, Frame, save_frame
+from slio.progress import Progress
+from slio.validate import ConfigError, read_toml
 from slsim import backend, bayer, preview, shapes, spectra
 from slsim import sensor as sensor_model
 from slsim.camera import CameraConfig
-from slsim.config import ConfigError, read_toml
-from slsim.filters import FilterSet, filter_record, load_filter_set
-from slsim.frame import ELECTRON_UNITS, RADIANCE_UNITS, Frame, save_frame
+from slsim.grid import on_grid
 from slsim.projector import Projector, ProjectorConfig
+from slsim.scene import built_scene
 from slsim.sensor import SensorConfig
-from slsim.settings import CaptureSettings, Progress, RenderSettings
-from slsim.scene import Scene, scene_from_dict
+from slsim.spec import RECORD_VERSION, FrameSpec
 from slsim.truth import pixel_truth, spot_truth, true_calibration
 
-RECORD_VERSION = 1
+__all__ = ["make_frame", "render_record", "write_frame", "render_calibration_set", "package_versions",
+           "CALIBRATION_SCENE"]
 
 
-def _versions() -> dict[str, str]:
+def package_versions() -> dict[str, str]:
+    """The versions a frame's record holds: the renderer's packages, slsim, Python, the spectra data."""
     names = ("mitsuba", "drjit", "numpy", "trimesh", "colour-science", "embreex")
     found = {}
     for name in names:
@@ -43,15 +49,10 @@ def _versions() -> dict[str, str]:
     return found
 
 
-def _filter_from_record(record: dict) -> FilterSet:
-    if "file_text" not in record:
-        return load_filter_set(record["spec"])
-    suffix = record.get("file_suffix", Path(record["spec"]).suffix)
-    with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / f"filters{suffix}"
-        path.write_text(record["file_text"])
-        loaded = load_filter_set(str(path))
-    return FilterSet(spec=record["spec"], names=loaded.names, transmission=loaded.transmission)
+@lru_cache(maxsize=8)
+def _projector(config: ProjectorConfig) -> Projector:
+    """The probe of a config, built once per process (its spectra and beam tables are costly)."""
+    return Projector(config)
 
 
 def _band_seed(seed: int, exposure: int) -> int:
@@ -59,23 +60,24 @@ def _band_seed(seed: int, exposure: int) -> int:
     return (seed * 1_000_003 + exposure) % (2**31)
 
 
-def make_frame(scene: Scene, camera: CameraConfig, filter_set: FilterSet, projector: Projector,
-               settings: RenderSettings, *, capture: CaptureSettings = CaptureSettings(),
-               sensor: SensorConfig | None = None, exposure_s: float | None = None,
-               variant: str | None = None, white_image: bool = False, progress: Progress | None = None) -> Frame:
-    """Render and label one frame.
+def make_frame(spec: FrameSpec, *, variant: str | None = None, progress: Progress | None = None) -> Frame:
+    """Render and label the frame of ``spec``.
 
-    ``capture``: one snapshot, or one exposure per channel (filter wheel) at the capture frame
-    rate, each with the scene moved by its motion and with its own truth. ``sensor``: when given,
-    the render is in photo-electrons and the sensor model writes ``raw_dn`` / ``image_dn``
-    (``exposure_s`` None: auto-exposure per exposure). ``variant`` as in backend.select_variant.
-    ``white_image``: also render the scene under the endoscope's white light alone (projector off,
+    ``spec.capture``: one snapshot, or one exposure per channel (filter wheel) at the capture frame
+    rate, each with the scene moved by its motion and with its own truth. ``spec.sensor``: when
+    given, the render is in photo-electrons and the sensor model writes ``raw_dn`` / ``image_dn``
+    (``spec.exposure_s`` None: auto-exposure per exposure). ``variant`` as in backend.select_variant.
+    ``spec.white_image``: also render the scene under the endoscope's white light alone (projector off,
     all channels at once, the first exposure's pose) into ``white_image`` (and ``white_image_dn``
     through the sensor, auto-exposed on its own): the calibration and texture image.
     """
     chosen = backend.select_variant(variant)
     from slsim.render import render_image  # needs the variant set
 
+    scene = built_scene(spec.scene, source="frame spec: scene")
+    camera, settings, capture, sensor = spec.camera, spec.render, spec.capture, spec.sensor
+    filter_set = on_grid(filter_set_from_record(spec.filter_set, where="frame spec: filter_set"))
+    projector = _projector(spec.probe)
     progress = progress or (lambda fraction, message: None)
     mode = capture.resolve(filter_set.spec)
     everything = list(range(filter_set.n_channels))
@@ -96,19 +98,13 @@ def make_frame(scene: Scene, camera: CameraConfig, filter_set: FilterSet, projec
                                             replace(settings, seed=_band_seed(settings.seed, p)), report)
         mesh = moved.combined_mesh()
         truth_at[time_s] = (spot_truth(moved, camera, projector, mesh), pixel_truth(moved, camera, projector, mesh))
-    if white_image:
+    if spec.white_image:
         white = render_image(scene.at_time(times[0]), camera, rendered_set, projector,
                              replace(settings, illumination="white", seed=_band_seed(settings.seed, 2000)),
                              lambda fraction, message: progress(1.0, f"white light: {message}"))
     truths = [(t, *truth_at[t if scene.motion is not None else 0.0]) for t in times]
     _, spots, pixels = truths[0]
-    record = {
-        "record_version": RECORD_VERSION, "variant": chosen, "versions": _versions(),
-        "scene": scene.record, "camera": camera.to_dict(), "filter_set": filter_record(filter_set.spec),
-        "projector": projector.config.to_dict(), "render": settings.to_dict(), "capture": capture.to_dict(),
-        "sensor": None if sensor is None else asdict(sensor), "exposure_s": exposure_s,
-        "white_image": white_image,
-    }
+    record = {"record_version": RECORD_VERSION, "variant": chosen, "versions": package_versions(), **spec.to_dict()}
     optional: dict = {}
     if mode == "sequential":
         optional.update(band_time_s=np.array([t for t, _, _ in truths]),
@@ -117,13 +113,13 @@ def make_frame(scene: Scene, camera: CameraConfig, filter_set: FilterSet, projec
                         band_label=np.stack([p.label for _, _, p in truths]))
     units = RADIANCE_UNITS
     if sensor is not None:
-        image, sensor_arrays = _expose(image, groups, camera, sensor, exposure_s, settings.seed, mode)
+        image, sensor_arrays = _expose(image, groups, camera, sensor, spec.exposure_s, settings.seed, mode)
         optional.update(sensor_arrays)
         units = ELECTRON_UNITS
-        if white_image:
+        if spec.white_image:
             white, white_arrays = _expose(white, [everything], camera, sensor, None, settings.seed + 1, "snapshot")
             optional["white_image_dn"] = white_arrays["image_dn"]
-    if white_image:
+    if spec.white_image:
         optional["white_image"] = white
     return Frame(image=image, channels=filter_set.names, depth_mm=pixels.depth_mm, normal=pixels.normal,
                  label=pixels.label, spots=spots.table(), calibration=true_calibration(camera, projector, scene),
@@ -154,22 +150,18 @@ def _expose(radiance: np.ndarray, groups: list[list[int]], camera: CameraConfig,
 
 def render_record(record: dict, *, progress: Progress | None = None) -> Frame:
     """Render a frame again from its record (``frame.record``)."""
-    projector_cfg = dict(record["projector"])
-    projector_cfg["damaged_fibres"] = tuple(tuple(p) for p in projector_cfg.get("damaged_fibres", ()))
-    sensor = None if record.get("sensor") is None else sensor_model.SensorConfig(**record["sensor"])
-    return make_frame(scene_from_dict(record["scene"], source="frame record: scene"),
-                      CameraConfig(**record["camera"]), _filter_from_record(record["filter_set"]),
-                      Projector(ProjectorConfig(**projector_cfg)), RenderSettings(**record["render"]),
-                      capture=CaptureSettings(**record.get("capture", {})), sensor=sensor,
-                      exposure_s=record.get("exposure_s"), variant=record["variant"],
-                      white_image=record.get("white_image", False), progress=progress)
+    version = record.get("record_version") if isinstance(record, dict) else None
+    if version != RECORD_VERSION:
+        raise ConfigError(f"frame record: record_version: this slsim renders records of version {RECORD_VERSION}, "
+                          f"the frame's is {version!r}")
+    return make_frame(FrameSpec.from_dict(record, source="frame record"), variant=record.get("variant"),
+                      progress=progress)
 
 
-def write_frame(frame: Frame, out_dir: str | Path, *, overwrite: bool = False,
-                scene: Scene | None = None, peak_wavelength_nm: np.ndarray | None = None) -> Path:
-    """Save a frame with its previews (and the ground-truth mesh when ``scene`` is given)."""
-    peaks = (peak_wavelength_nm if peak_wavelength_nm is not None
-             else _filter_from_record(frame.record["filter_set"]).peak_wavelength_nm)
+def write_frame(frame: Frame, out_dir: str | Path, *, overwrite: bool = False) -> Path:
+    """Save a frame (slio.frame.save_frame) with its previews and the ground-truth mesh of its scene."""
+    filter_set = on_grid(filter_set_from_record(frame.record["filter_set"]))
+    peaks = filter_set.peak_wavelength_nm
     picture = preview.false_colour(frame.image, peaks)
     visible = frame.visible
     labelled = preview.draw_labels(picture, np.column_stack([frame.spots["u_px"], frame.spots["v_px"]])[visible],
@@ -185,32 +177,32 @@ def write_frame(frame: Frame, out_dir: str | Path, *, overwrite: bool = False,
             frame.white_image_dn.astype(np.float32) - frame.record["sensor"]["black_level_dn"], 0.0, None)
         white_picture = preview.false_colour(white, peaks)
         extra["white.png"] = lambda p: preview.write_png(p, white_picture)
-    if scene is not None:
-        extra["scene.ply"] = lambda p: scene.combined_mesh().export(p)
+    scene = built_scene(frame.record["scene"], source="frame record: scene")
+    extra["scene.ply"] = lambda p: scene.combined_mesh().export(p)
     return save_frame(frame, out_dir, overwrite=overwrite, extra_files=extra)
 
 
 CALIBRATION_SCENE = Path(__file__).resolve().parents[1] / "scenes" / "calibration.toml"
 
 
-def render_calibration_set(out_dir: str | Path, *, camera: CameraConfig, filter_set: FilterSet,
-                           settings: RenderSettings, n_poses: int = 8, n_field_poses: int = 8,
-                           sensor: SensorConfig | None = None,
-                           scene_file: str | Path = CALIBRATION_SCENE, capture: CaptureSettings | None = None,
+def render_calibration_set(out_dir: str | Path, base: FrameSpec, *, n_poses: int = 8, n_field_poses: int = 8,
+                           scene_file: str | Path = CALIBRATION_SCENE,
                            progress: Progress | None = None) -> list[Path]:
     """Render the calibration target for ``slrecon calibrate``: ``out_dir/pose{i}``, each a frame holding
     the SL image and the white-light image (``white_image[_dn]``).
 
-    Poses 0..n_poses-1 are the standard, spot-carrying poses (shapes.checkerboard_pose); then
-    ``n_field_poses`` more spread the board over the whole field of view (shapes.checkerboard_field_pose:
-    mostly for the camera's intrinsics and distortion). ``scene_file``'s first shape must be a
-    checkerboard. Poses already on disk (complete: frames are written atomically) are kept, so an
-    interrupted set resumes where it stopped. Returns the pose directories.
+    ``base``: the camera, filter set, sensor, probe and render settings of every pose (its scene is
+    replaced by the board's; pose i renders with seed ``base.render.seed + i``). Poses 0..n_poses-1
+    are the standard, spot-carrying poses (shapes.checkerboard_pose); then ``n_field_poses`` more
+    spread the board over the whole field of view (shapes.checkerboard_field_pose: mostly for the
+    camera's intrinsics and distortion). ``scene_file``'s first shape must be a checkerboard. Poses
+    already on disk (complete: frames are written atomically) are kept, so an interrupted set
+    resumes where it stopped. Returns the pose directories.
     """
-    from slsim.scene import scene_from_dict
+    from slsim.scene import load_scene_table
 
-    base = read_toml(scene_file, what="calibration scene")
-    board = (base.get("shape") or [{}])[0]
+    base_table = read_toml(scene_file, what="calibration scene")
+    board = (base_table.get("shape") or [{}])[0]
     if board.get("type") != "checkerboard":
         raise ConfigError(f"{scene_file}: shape[0].type: expected 'checkerboard' (a calibration target), "
                           f"got {board.get('type')!r}")
@@ -228,14 +220,13 @@ def render_calibration_set(out_dir: str | Path, *, camera: CameraConfig, filter_
             continue
         pose = (shapes.checkerboard_pose(index=i, n_poses=n_poses, **layout) if i < n_poses
                 else shapes.checkerboard_field_pose(index=i - n_poses, n_poses=n_field_poses, **layout))
-        scene = scene_from_dict({**base, "shape": [{**board, **pose}, *base["shape"][1:]]},
-                                source=f"{scene_file} (pose {i})")
+        table = load_scene_table({**base_table, "shape": [{**board, **pose}, *base_table["shape"][1:]]},
+                                 source=f"{scene_file} (pose {i})")
 
         def report(fraction: float, message: str, i: int = i) -> None:
             progress((i + fraction) / total, f"pose {i + 1}/{total}: {message}")
 
-        frame = make_frame(scene, camera, filter_set, Projector(), replace(settings, seed=settings.seed + i),
-                           capture=capture or CaptureSettings(), sensor=sensor, white_image=True, progress=report)
-        write_frame(frame, target, scene=scene, peak_wavelength_nm=filter_set.peak_wavelength_nm)
+        spec = replace(base, scene=table, white_image=True, render=replace(base.render, seed=base.render.seed + i))
+        write_frame(make_frame(spec, progress=report), target)
     progress(1.0, f"{total} poses")
     return poses

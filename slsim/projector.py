@@ -20,12 +20,14 @@ from pathlib import Path
 import numpy as np
 from scipy.special import erf
 
+from slio.errors import InputError
+from slio.validate import ConfigError, check_keys, read_toml, typed_fields
 from slsim import spectra
-from slsim.config import ConfigError
 from slsim.grid import WAVELENGTH_GRID_NM, WAVELENGTH_STEP_NM, integrate
 
 N_FIBRES = 127
 N_RINGS = 6  # 1 + 3 * 6 * 7 = 127 fibres in a centred hexagon
+PROBES_DIR = Path(__file__).resolve().parents[1] / "probes"
 
 
 @dataclass(frozen=True)
@@ -81,6 +83,44 @@ class ProjectorConfig:
         if d["fibre_map_file"] is None:
             del d["fibre_map_file"]
         return d
+
+
+def load_probe(spec: str | Path) -> ProjectorConfig:
+    """A named probe ("paper" -> probes/paper.toml) or a probe TOML file -> its ProjectorConfig.
+
+    The file's ``[probe]`` table holds any ProjectorConfig field (the others keep their defaults);
+    ``damaged_fibres`` is a list of [fibre id, transmission] pairs and ``fibre_map_file`` (a measured
+    distal map) is relative to the probe file. Errors name the file and the field.
+    """
+    spec = str(spec)
+    path = Path(spec) if spec.endswith(".toml") else PROBES_DIR / f"{spec}.toml"
+    if not path.is_file():
+        known = ", ".join(sorted(p.stem for p in PROBES_DIR.glob("*.toml")))
+        raise ConfigError(f"{path}: probe file not found (named probes: {known})")
+    source = str(path)
+    data = read_toml(path, what="probe file")
+    check_keys(data, source=source, section="", required=("probe",), optional=("name", "description", "provenance"))
+    table = dict(data["probe"])
+    damaged = table.pop("damaged_fibres", None)
+    values = typed_fields(ProjectorConfig, table, source=source, section="probe", skip=("damaged_fibres",))
+    if damaged is not None:
+        values["damaged_fibres"] = _damaged_fibres(damaged, source)
+    if values.get("fibre_map_file") is not None:
+        values["fibre_map_file"] = str((path.parent / values["fibre_map_file"]).resolve())
+    try:
+        return ProjectorConfig(**values)
+    except InputError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+
+
+def _damaged_fibres(value, source: str) -> tuple[tuple[int, float], ...]:
+    ok = isinstance(value, list) and all(
+        isinstance(p, list) and len(p) == 2 and isinstance(p[0], int) and not isinstance(p[0], bool)
+        and isinstance(p[1], (int, float)) and not isinstance(p[1], bool) for p in value)
+    if not ok:
+        raise ConfigError(f"{source}: probe.damaged_fibres: expected a list of [fibre id, transmission] pairs, "
+                          f"got {value!r}")
+    return tuple((int(i), float(t)) for i, t in value)
 
 
 def hexagon_slots(n_rings: int = N_RINGS) -> np.ndarray:
@@ -183,7 +223,7 @@ class Projector:
     def source_spectrum_w_per_nm(self) -> np.ndarray:
         """(L,) supercontinuum power density on the grid, W/nm, scaled to ``source_power_w`` in total."""
         sd = spectra.load_supercontinuum()
-        density = np.interp(WAVELENGTH_GRID_NM, sd.wavelengths, sd.values, left=0.0, right=0.0)
+        density = np.interp(WAVELENGTH_GRID_NM, sd.wavelength_nm, sd.column("relative_power"), left=0.0, right=0.0)
         return density * self.config.source_power_w / integrate(density)
 
     @cached_property

@@ -27,14 +27,15 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from slio.filters import FilterSet
+from slio.progress import Progress
+from slio.validate import ConfigError
 from slsim.camera import UNDISTORT_ITERATIONS, CameraConfig
-from slsim.config import ConfigError
 from slsim.diffusion import beam_profiles
-from slsim.filters import FilterSet
-from slsim.grid import WAVELENGTH_GRID_NM, WAVELENGTH_MAX_NM, WAVELENGTH_MIN_NM, WAVELENGTH_STEP_NM
+from slsim.grid import WAVELENGTH_GRID_NM, WAVELENGTH_MAX_NM, WAVELENGTH_MIN_NM, WAVELENGTH_STEP_NM, on_grid
 from slsim.projector import N_RINGS, Projector
 from slsim.scene import Rig, Scene
-from slsim.settings import Progress, RenderSettings
+from slsim.settings import RenderSettings
 from slsim.spectra import load_white_light
 from slsim.tissue import Material, TissueOptics
 
@@ -246,7 +247,7 @@ def _mitsuba_mesh(name: str, mesh, material: Material, smooth: bool, broad_light
 def white_light(settings: RenderSettings) -> dict:
     """The endoscope light: an isotropic point source, I(lambda) = P s(lambda) / (4 pi int s), W/(sr nm)."""
     sd = load_white_light()
-    density = np.interp(_MATERIAL_GRID_NM, sd.wavelengths, sd.values)
+    density = np.interp(_MATERIAL_GRID_NM, sd.wavelength_nm, sd.column("relative_power"))
     density = density / np.trapezoid(density, _MATERIAL_GRID_NM) * settings.white_light_power_w / (4 * np.pi)
     return {"type": "point", "position": list(WHITE_LIGHT_POSITION_MM), "intensity": _irregular(density)}
 
@@ -586,6 +587,7 @@ def render_image(scene: Scene, camera: CameraConfig, filter_set: FilterSet, proj
     """
     if not mi.variant():
         raise RuntimeError("no Mitsuba variant is set: call slsim.backend.select_variant() first")
+    filter_set = on_grid(filter_set)
     progress = progress or (lambda fraction, message: None)
     if settings.illumination == "sl+white":
         sl = render_image(scene, camera, filter_set, projector, replace(settings, illumination="sl"),

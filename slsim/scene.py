@@ -2,7 +2,10 @@
 
 Coordinates are the camera frame (x right, y down, z forward, mm); the camera sits at the origin.
 A scene file (see scenes/plane.toml) holds ``name``, ``description``, an optional ``[rig]`` table,
-an optional ``[motion]`` table (respiration) and a list of ``[[shape]]`` tables. A shape's ``type``
+an optional ``[motion]`` table (respiration), an optional ``[pose]`` table (a rigid move of every
+shape: ``rotate_deg`` about the camera's x, y, z axes, R = Rz Ry Rx, through ``center_mm``, by
+default the centre of the shapes' bounding box; then ``translate_mm``) and a list of ``[[shape]]``
+tables. A shape's ``type``
 is one of SHAPE_TYPES: ``plane``, ``sphere``, ``mesh`` (a user file), or a generator of the scene
 library (slsim.shapes: ``slab``, ``checkerboard``, ``heart``, ``bowel``, ``polyp``, ``liver``, whose
 other fields are the generator's keyword arguments); it is made of a grey paint (``albedo``) or a
@@ -12,6 +15,8 @@ from __future__ import annotations
 
 import copy
 import inspect
+import json
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -19,8 +24,8 @@ from typing import Any, Callable
 import numpy as np
 import trimesh
 
+from slio.validate import ConfigError, as_float, as_int, as_vector, check_keys, read_toml
 from slsim import shapes
-from slsim.config import ConfigError, as_float, as_int, as_vector, check_keys, read_toml
 from slsim.tissue import Material, material_from_value
 
 
@@ -169,8 +174,10 @@ def _sphere(table: dict, source: str, field: str) -> list[Part]:
 
 
 def _mesh_file(table: dict, source: str, field: str) -> list[Part]:
-    """A user's mesh file (PLY, OBJ, STL, ...; path relative to the scene file), camera frame, mm."""
-    _keys(table, source, field, ("file",), ("scale", "translate_mm", "smooth"))
+    """A user's mesh file (PLY, OBJ, STL, ...; path relative to the scene file), camera frame, mm:
+    scaled by ``scale``, turned by ``rotate_deg`` (about the file's x, y, z axes through its origin,
+    R = Rz Ry Rx), then moved by ``translate_mm``."""
+    _keys(table, source, field, ("file",), ("scale", "rotate_deg", "translate_mm", "smooth"))
     path = Path(str(table["file"]))
     if not path.is_absolute():
         path = Path(source).parent / path
@@ -184,6 +191,11 @@ def _mesh_file(table: dict, source: str, field: str) -> list[Part]:
         raise ConfigError(f"{source}: {field}.file: {path} holds no triangle mesh")
     mesh.apply_scale(as_float(table.get("scale", 1.0), source=source, field=f"{field}.scale", minimum=0,
                               strict_min=True))
+    if "rotate_deg" in table:
+        rotation = np.eye(4)
+        rotation[:3, :3] = shapes.rotation_matrix(as_vector(table["rotate_deg"], source=source,
+                                                            field=f"{field}.rotate_deg", length=3))
+        mesh.apply_transform(rotation)
     mesh.apply_translation(as_vector(table.get("translate_mm", [0, 0, 0]), source=source,
                                      field=f"{field}.translate_mm", length=3))
     smooth = table.get("smooth", True)
@@ -258,7 +270,7 @@ def _shape_material(table: dict, source: str, field: str) -> Material:
 def scene_from_dict(data: dict[str, Any], *, source: str = "<scene>") -> Scene:
     """Validate a parsed scene table and build it. ``source`` names the file in error messages."""
     check_keys(data, source=source, section="", required=("name", "shape"),
-               optional=("description", "rig", "motion"))
+               optional=("description", "rig", "motion", "pose"))
     rig_table = data.get("rig", {})
     check_keys(rig_table, source=source, section="rig", required=(),
                optional=("projector_position_mm", "projector_toe_in_deg", "projector_roll_deg"))
@@ -290,8 +302,26 @@ def scene_from_dict(data: dict[str, Any], *, source: str = "<scene>") -> Scene:
                                   f"needs a closed (watertight) mesh; this {table['type']} is open (give it a "
                                   "thickness / use a closed shape, or use subsurface = 'diffusion')")
             shapes.append(Shape(name=name + suffix, mesh=mesh, material=part_material, smooth=smooth))
-    return Scene(name=str(data["name"]), description=str(data.get("description", "")), rig=rig,
-                 shapes=tuple(shapes), record=copy.deepcopy(data), motion=_motion(data.get("motion"), source))
+    scene = Scene(name=str(data["name"]), description=str(data.get("description", "")), rig=rig,
+                  shapes=tuple(shapes), record=copy.deepcopy(data), motion=_motion(data.get("motion"), source))
+    return _posed(scene, data.get("pose"), source)
+
+
+def _posed(scene: Scene, table: dict | None, source: str) -> Scene:
+    """The scene with every shape moved by its ``[pose]`` table (module docstring); itself without one."""
+    if table is None:
+        return scene
+    check_keys(table, source=source, section="pose", required=(), optional=("rotate_deg", "center_mm", "translate_mm"))
+    rotate = as_vector(table.get("rotate_deg", [0.0, 0.0, 0.0]), source=source, field="pose.rotate_deg", length=3)
+    shift = as_vector(table.get("translate_mm", [0.0, 0.0, 0.0]), source=source, field="pose.translate_mm", length=3)
+    if not any(rotate) and not any(shift):
+        return scene
+    centre = (np.asarray(as_vector(table["center_mm"], source=source, field="pose.center_mm", length=3))
+              if "center_mm" in table else scene.combined_mesh().bounds.mean(axis=0))
+    transform = np.eye(4)
+    transform[:3, :3] = shapes.rotation_matrix(rotate)
+    transform[:3, 3] = centre - transform[:3, :3] @ centre + np.asarray(shift, dtype=np.float64)
+    return scene.transformed(transform)
 
 
 def _motion(table: dict | None, source: str) -> Motion | None:
@@ -308,3 +338,42 @@ def _motion(table: dict | None, source: str) -> Motion | None:
 def load_scene(path: str | Path) -> Scene:
     """Read and validate a scene TOML file."""
     return scene_from_dict(read_toml(path, what="scene file"), source=str(path))
+
+
+def _absolute_mesh_files(table: dict, source: str) -> dict:
+    """``table`` with every mesh shape's ``file`` as an absolute path (relative paths are the scene file's)."""
+    out = copy.deepcopy(table)
+    for shape in out.get("shape", []) if isinstance(out.get("shape"), list) else []:
+        if isinstance(shape, dict) and shape.get("type") == "mesh" and isinstance(shape.get("file"), str):
+            path = Path(shape["file"])
+            shape["file"] = str(path if path.is_absolute() else (Path(source).parent / path).resolve())
+    return out
+
+
+def load_scene_table(scene: str | Path | dict, *, source: str | None = None) -> dict:
+    """A scene file (or a parsed table from ``source``) as a self-contained, validated table: what a
+    frame specification holds (mesh files as absolute paths). Raises ConfigError naming file and field."""
+    if isinstance(scene, dict):
+        source = source or "<scene>"
+        table = _absolute_mesh_files(scene, source)
+    else:
+        source = str(scene)
+        table = _absolute_mesh_files(read_toml(scene, what="scene file"), source)
+    built_scene(table, source=source)
+    return table
+
+
+_BUILT: OrderedDict[str, Scene] = OrderedDict()  # the last few scenes built, by their table
+
+
+def built_scene(table: dict, *, source: str = "<scene>") -> Scene:
+    """``scene_from_dict(table)``, the last few kept (by the table's content; ``source`` names it in
+    errors when it is built): a scene that is checked and then rendered, or a stream of frames of one
+    scene, builds its meshes once. The Scene is shared: do not modify it."""
+    key = json.dumps(table, sort_keys=True, default=str)
+    if key not in _BUILT:
+        _BUILT[key] = scene_from_dict(table, source=source)
+        while len(_BUILT) > 4:
+            _BUILT.popitem(last=False)
+    _BUILT.move_to_end(key)
+    return _BUILT[key]

@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 import os
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from functools import lru_cache
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, TypeVar
@@ -28,10 +28,11 @@ from typing import TYPE_CHECKING, Callable, TypeVar
 import numpy as np
 from scipy import special
 
+from slio.errors import InputError
+from slio.filters import FilterSet
+from slio.validate import ConfigError, as_float, as_int, check_keys
 from slsim import spectra
-from slsim.config import ConfigError, as_float, as_int, check_keys
-from slsim.filters import FilterSet
-from slsim.grid import WAVELENGTH_GRID_NM, resample
+from slsim.grid import WAVELENGTH_GRID_NM, on_grid, resample
 
 if TYPE_CHECKING:
     from slsim.camera import CameraConfig
@@ -139,20 +140,17 @@ def load_sensor(spec: str | Path) -> SensorConfig:
               if f.type in convert else table[f.name] for f in fields(SensorConfig)}
     try:
         return SensorConfig(**values)
-    except ConfigError as exc:
+    except InputError as exc:
         raise ConfigError(f"{source}: {exc}") from None
 
 
 def quantum_efficiency(sensor: SensorConfig) -> np.ndarray:
     """(L,) float64 QE on WAVELENGTH_GRID_NM, electrons per incident photon (linear between table rows)."""
-    path = spectra.SPECTRA_DIR / sensor.quantum_efficiency
-    try:
-        msds = spectra.load_csv_spectra(path, columns=("wavelength_nm", "qe"))
-    except spectra.SpectraFormatError as exc:
-        raise ConfigError(str(exc)) from exc
-    qe = resample(np.asarray(msds.wavelengths), np.asarray(msds.values)[:, 0])
+    table = spectra.load_table(sensor.quantum_efficiency, ("wavelength_nm", "qe"))
+    qe = resample(table.wavelength_nm, table.column("qe"))
     if np.any(qe < 0) or np.any(qe > 1):
-        raise ConfigError(f"{path.name}: qe: expected electrons per photon in [0, 1], got {qe.min()}..{qe.max()}")
+        raise ConfigError(f"{spectra.SPECTRA_DIR / sensor.quantum_efficiency}: qe: expected electrons per photon in "
+                          f"[0, 1], got {qe.min()}..{qe.max()}")
     return qe
 
 
@@ -161,14 +159,14 @@ def electron_filter_set(filter_set: FilterSet, sensor: SensorConfig) -> FilterSe
 
     Rendering with it integrates photo-electron rates (e- s^-1 mm^-2 sr^-1) instead of radiance
     (W mm^-2 sr^-1). Same channel names; spec e.g. "ms8+qe:icx204_endoscope". A set of camera
-    sensitivities (``response == "sensitivity"``, e.g. "rgb") already contains the silicon's spectral
+    sensitivities (``kind == "sensitivity"``, e.g. "rgb") already contains the silicon's spectral
     QE, so it is scaled by the sensor's peak QE only.
     """
+    filter_set = on_grid(filter_set)
     photon_energy_j = PLANCK_J_S * LIGHT_SPEED_M_S / (WAVELENGTH_GRID_NM * 1e-9)
     qe = quantum_efficiency(sensor)
-    factor = (qe.max() if filter_set.response == "sensitivity" else qe) / photon_energy_j
-    return FilterSet(spec=f"{filter_set.spec}+qe:{sensor.name}", names=filter_set.names,
-                     transmission=filter_set.transmission * factor, response=filter_set.response)
+    factor = (qe.max() if filter_set.kind == "sensitivity" else qe) / photon_energy_j
+    return replace(filter_set, spec=f"{filter_set.spec}+qe:{sensor.name}", transmission=filter_set.transmission * factor)
 
 
 def electron_rate(image: np.ndarray, camera: CameraConfig, sensor: SensorConfig) -> np.ndarray:

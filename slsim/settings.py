@@ -2,17 +2,14 @@
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Callable
 
-from slsim.config import ConfigError
+from slio.validate import ConfigError
 
 SPECTRAL_ESTIMATORS = ("fibre", "film")
 EMITTER_MODELS = ("projector", "spots")
 CAPTURE_MODES = ("auto", "snapshot", "sequential")
 #: What lights the image: the SL projector, the endoscope's white light, or both at once.
 ILLUMINATIONS = ("sl", "white", "sl+white")
-#: progress callback: (fraction done 0..1, message)
-Progress = Callable[[float, str], None]
 
 
 @dataclass(frozen=True)

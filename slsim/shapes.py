@@ -79,6 +79,15 @@ def _count(value, name: str, minimum: int) -> int:
 
 # --- building blocks -------------------------------------------------------------------------------
 
+def rotation_matrix(rotate_deg) -> np.ndarray:
+    """(3, 3) rotation by ``rotate_deg`` (3,) about the x, y, z axes, applied in that order: R = Rz Ry Rx."""
+    ax, ay, az = np.radians(np.asarray(rotate_deg, dtype=np.float64))
+    rx = np.array([[1, 0, 0], [0, np.cos(ax), -np.sin(ax)], [0, np.sin(ax), np.cos(ax)]])
+    ry = np.array([[np.cos(ay), 0, np.sin(ay)], [0, 1, 0], [-np.sin(ay), 0, np.cos(ay)]])
+    rz = np.array([[np.cos(az), -np.sin(az), 0], [np.sin(az), np.cos(az), 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
 def surface_frame(normal, rotation_deg: float = 0.0) -> np.ndarray:
     """(3, 3) columns e1, e2, n of a surface facing along unit ``normal``.
 

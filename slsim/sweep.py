@@ -55,9 +55,11 @@ from typing import Any
 
 import numpy as np
 
-from slsim.config import ConfigError, as_float, as_int, as_vector, check_keys, read_toml, where
+from slio.errors import InputError
+from slio.validate import ConfigError, as_float, as_int, as_vector, check_keys, read_toml, typed_fields, where
 from slsim.projector import N_FIBRES, ProjectorConfig
-from slsim.settings import CAPTURE_MODES, RenderSettings
+from slsim.settings import CAPTURE_MODES, CaptureSettings, RenderSettings
+from slsim.spec import FrameSpec, frame_spec
 
 SECTIONS = ("scene", "camera", "render", "projector")
 #: Camera section: filter set, sensor model, exposure and capture (width_px/height_px optional).
@@ -343,7 +345,7 @@ def _base_scenes(tables: Any, source: str, base_dir: Path) -> tuple[BaseScene, .
         file = (base_dir / table["file"]).resolve()
         try:
             scene = load_scene(file)  # validates the base scene itself, naming its file
-        except ConfigError as exc:
+        except InputError as exc:
             raise ConfigError(f"{source}: {field}.file: {exc}") from exc
         weight = as_float(table.get("weight", 1.0), source=source, field=f"{field}.weight", minimum=0,
                           strict_min=True)
@@ -427,7 +429,7 @@ def _dry_run(sweep: Sweep) -> None:
         applicable = [(j, p) for j, p in enumerate(sweep.parameters) if p.scenes is None or scene.name in p.scenes]
         try:
             _try_config(sweep, scene, applicable)
-        except ConfigError as combined:
+        except InputError as combined:
             _try_config(sweep, scene, [])
             for j, parameter in applicable:
                 _try_config(sweep, scene, [(j, parameter)])
@@ -449,8 +451,8 @@ def _try_config(sweep: Sweep, scene: BaseScene, parameters: list[tuple[int, Para
     else:
         context = "with every parameter at a representative value" if parameters else "with the base settings"
     try:
-        frame_inputs(config, source=context)
-    except ConfigError as exc:
+        frame_spec_of(config, source=context)
+    except InputError as exc:
         raise ConfigError(f"{sweep.source}: {exc}") from None
 
 
@@ -488,7 +490,8 @@ def _is_count(value: Any) -> bool:
 
 def frame_config(sweep: Sweep, index: int) -> dict:
     """The full configuration of frame ``index`` (0 <= index < sweep.frames): JSON-friendly, explicit
-    (no randomness left), a pure function of (sweep, index). ``frame_inputs`` turns it into objects."""
+    (no randomness left), a pure function of (sweep, index). ``frame_spec_of`` turns it into the frame's
+    specification."""
     if not 0 <= index < sweep.frames:
         raise IndexError(f"frame index {index} outside 0..{sweep.frames - 1}")
     weights = np.array([s.weight for s in sweep.scenes])
@@ -508,78 +511,35 @@ def frame_config(sweep: Sweep, index: int) -> dict:
 
 
 # ------------------------------------------------------------------------------------------------
-# Configuration -> renderer inputs
+# Configuration -> frame specification
 # ------------------------------------------------------------------------------------------------
-@dataclass(frozen=True, eq=False)
-class FrameInputs:
-    """Everything ``pipeline.make_frame`` takes (the projector as its config; building it is cached)."""
-
-    scene: Any            # slsim.scene.Scene
-    camera: Any           # slsim.camera.CameraConfig
-    filter_set: Any       # slsim.filters.FilterSet
-    projector: ProjectorConfig
-    settings: RenderSettings
-    capture: Any          # slsim.settings.CaptureSettings
-    sensor: Any           # slsim.sensor.SensorConfig | None
-    exposure_s: float | None
-
-
-def frame_inputs(config: dict, *, source: str) -> FrameInputs:
-    """Validate a frame configuration and build the renderer inputs; ConfigError names ``source``
-    (e.g. "frame 42"), the file and the field. The scene is read as its own file (``scene_file``),
-    so paths inside it resolve as they do for ``slsim render``."""
-    from slsim.camera import CameraConfig, load_camera_geometry
-    from slsim.filters import load_filter_set
-    from slsim.scene import scene_from_dict
-    from slsim.sensor import load_sensor
-    from slsim.settings import CaptureSettings
-
-    scene = _prefixed(source, scene_from_dict, config["scene"], source=config["scene_file"])
+def frame_spec_of(config: dict, *, source: str) -> FrameSpec:
+    """Validate a frame configuration (``frame_config``) and build its frame specification; ConfigError
+    names ``source`` (e.g. "frame 42"), the file and the field. The scene is read as its own file
+    (``scene_file``), so paths inside it resolve as they do for ``slsim render``."""
     cam = config["camera"]
     if not isinstance(cam["filters"], str):
-        raise ConfigError(f"{source}: camera.filters: expected rgb, ms8, equal:N[:FWHM_NM] or a filter file, got {cam['filters']!r}")
-    filter_set = _prefixed(source, load_filter_set, cam["filters"])
+        raise ConfigError(f"{source}: camera.filters: expected rgb, ms8, equal:N[:FWHM_NM] or a filter file, "
+                          f"got {cam['filters']!r}")
     if not isinstance(cam["sensor"], str):
         raise ConfigError(f"{source}: camera.sensor: expected a camera name, a .toml file or 'none', "
                           f"got {cam['sensor']!r}")
     size = {k: as_int(cam[k], source=source, field=f"camera.{k}") for k in CAMERA_OPTIONAL if k in cam}
-    if cam["sensor"] == "none":
-        sensor, camera = None, _prefixed(source, CameraConfig, **size)
-    else:
-        sensor = _prefixed(source, load_sensor, cam["sensor"])
-        camera = _prefixed(source, load_camera_geometry, cam["sensor"], **size)
     exposure_ms = cam["exposure_ms"]
     if exposure_ms != "auto":
         exposure_ms = as_float(exposure_ms, source=source, field="camera.exposure_ms", minimum=0, strict_min=True)
     if cam["capture"] not in CAPTURE_MODES:
         raise ConfigError(f"{source}: camera.capture: expected one of {', '.join(CAPTURE_MODES)}, "
                           f"got {cam['capture']!r}")
-    capture = CaptureSettings(mode=cam["capture"], frame_rate_hz=as_float(
-        cam["frame_rate_hz"], source=source, field="camera.frame_rate_hz", minimum=0, strict_min=True))
-    render = _typed(RenderSettings, config["render"], source=source, section="render")
-    settings = _prefixed(source, RenderSettings, **render)
-    return FrameInputs(scene=scene, camera=camera, filter_set=filter_set, projector=_projector(config, source),
-                       settings=settings, capture=capture, sensor=sensor,
-                       exposure_s=None if exposure_ms == "auto" else exposure_ms * 1e-3)
-
-
-def _typed(cls, table: dict, *, source: str, section: str, skip: tuple[str, ...] = ()) -> dict:
-    """The fields of dataclass ``cls`` in ``table`` (minus ``skip``), type-checked by their annotation
-    (int, float, str, or "X | None"); ranges are the dataclass's own checks."""
-    kinds = {f.name: str(f.type).removesuffix(" | None") for f in fields(cls)}
-    values = {}
-    for key, value in table.items():
-        if key in skip:
-            continue
-        field = f"{section}.{key}"
-        if kinds[key] == "float":
-            value = as_float(value, source=source, field=field)
-        elif kinds[key] == "int":
-            value = as_int(value, source=source, field=field)
-        elif kinds[key] == "str" and not isinstance(value, str):
-            raise ConfigError(f"{source}: {field}: expected a string, got {value!r}")
-        values[key] = value
-    return values
+    frame_rate = as_float(cam["frame_rate_hz"], source=source, field="camera.frame_rate_hz", minimum=0,
+                          strict_min=True)
+    render = typed_fields(RenderSettings, config["render"], source=source, section="render")
+    return _prefixed(source, frame_spec, config["scene"], scene_source=config["scene_file"], camera=cam["filters"],
+                     sensor=cam["sensor"], width_px=size.get("width_px"), height_px=size.get("height_px"),
+                     probe=_projector(config, source),
+                     capture=_prefixed(source, CaptureSettings, mode=cam["capture"], frame_rate_hz=frame_rate),
+                     render=_prefixed(source, RenderSettings, **render),
+                     exposure_s=None if exposure_ms == "auto" else exposure_ms * 1e-3)
 
 
 def _projector(config: dict, source: str) -> ProjectorConfig:
@@ -595,14 +555,15 @@ def _projector(config: dict, source: str) -> ProjectorConfig:
     transmission = as_float(table["damaged_transmission"], source=source, field="projector.damaged_transmission",
                             minimum=0, maximum=1)
     damaged = [(int(i), t) for i, t in listed] + [(i, transmission) for i in table["drawn_damaged_fibres"]]
-    values = _typed(ProjectorConfig, table, source=source, section="projector",
-                    skip=(*PROJECTOR_DEFAULTS, "drawn_damaged_fibres"))
+    values = typed_fields(ProjectorConfig, {k: v for k, v in table.items()
+                                            if k not in (*PROJECTOR_DEFAULTS, "drawn_damaged_fibres")},
+                          source=source, section="projector", skip=("damaged_fibres",))
     return _prefixed(source, ProjectorConfig, damaged_fibres=tuple(damaged), **values)
 
 
 def _prefixed(prefix: str, build, *args, **kwargs):
-    """``build(*args, **kwargs)``, with ``prefix`` put before a ConfigError's message."""
+    """``build(*args, **kwargs)``, with ``prefix`` put before an InputError's message."""
     try:
         return build(*args, **kwargs)
-    except ConfigError as exc:
+    except InputError as exc:
         raise ConfigError(f"{prefix}: {exc}") from None

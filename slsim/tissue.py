@@ -27,9 +27,11 @@ from pathlib import Path
 
 import numpy as np
 
-from slsim.config import ConfigError, as_float, check_keys, read_toml
+from slio.errors import InputError
+from slio.datafile import read_provenance
+from slio.validate import ConfigError, as_float, check_keys, read_toml
 from slsim.grid import WAVELENGTH_MAX_NM, WAVELENGTH_MIN_NM
-from slsim.spectra import HAEMOGLOBIN_FILE, SPECTRA_DIR, load_csv_spectra, read_provenance
+from slsim.spectra import HAEMOGLOBIN_FILE, load_table
 
 TISSUES_DIR = Path(__file__).resolve().parents[1] / "tissues"
 BLOOD_HAEMOGLOBIN_G_PER_L = 150.0     # whole blood (Prahl; Jacques 2013)
@@ -65,10 +67,9 @@ def _scalars(table: dict, *, source: str, prefix: str) -> dict[str, float]:
 @lru_cache(maxsize=1)
 def haemoglobin_absorption_per_mm() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Whole-blood absorption (wavelength_nm (L,), mu_a HbO2 (L,), mu_a Hb (L,)) in mm^-1, Prahl's table."""
-    msds = load_csv_spectra(SPECTRA_DIR / HAEMOGLOBIN_FILE,
-                            columns=("wavelength_nm", "hbo2_per_cm_per_molar", "hb_per_cm_per_molar"))
+    table = load_table(HAEMOGLOBIN_FILE, ("wavelength_nm", "hbo2_per_cm_per_molar", "hb_per_cm_per_molar"))
     per_mm = math.log(10) * BLOOD_HAEMOGLOBIN_G_PER_L / HAEMOGLOBIN_G_PER_MOL / 10.0  # cm^-1 -> mm^-1
-    return msds.wavelengths.copy(), msds.values[:, 0] * per_mm, msds.values[:, 1] * per_mm
+    return table.wavelength_nm.copy(), table.values[:, 0] * per_mm, table.values[:, 1] * per_mm
 
 
 @dataclass(frozen=True)
@@ -267,7 +268,7 @@ def material_from_value(value, *, source: str, field: str) -> Material:
     check_keys(value, source=source, section=field, required=("preset",), optional=("subsurface", *_SCALAR_FIELDS))
     try:
         tissue = load_tissue(value["preset"])
-    except ConfigError as exc:
+    except InputError as exc:
         raise ConfigError(f"{source}: {field}.preset: {exc}") from exc
     overrides = _scalars(value, source=source, prefix=field)
     subsurface = value.get("subsurface", "diffusion")

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
+from slio.calibration import simulated_calibration
 from slsim.camera import CameraConfig
 from slsim.projector import N_FIBRES, Projector
 from slsim.scene import Scene
@@ -54,18 +55,14 @@ class PixelTruth:
 
 
 def true_calibration(camera: CameraConfig, projector: Projector, scene: Scene) -> dict:
-    """The calibration a perfect calibration procedure would find (camera frame, mm)."""
+    """The calibration a perfect calibration procedure would find (camera frame, mm): the frame's
+    ``calibration`` (slio.calibration)."""
     R = scene.rig.rotation
-    return {
-        "image_size_px": [camera.width_px, camera.height_px],
-        "K": camera.K.tolist(),
-        "distortion": list(camera.distortion),  # OpenCV order k1 k2 p1 p2 k3
-        "camera_pose": "identity: the camera frame is the world frame",
-        "projector_centre_mm": scene.rig.centre_mm.tolist(),
-        "projector_rotation": R.tolist(),
-        "ray_direction": (projector.beam_direction @ R.T).tolist(),  # (127, 3) unit, camera frame
-        "centre_wavelength_nm": projector.centre_wavelength_nm.tolist(),
-    }
+    return simulated_calibration(image_size_px=(camera.width_px, camera.height_px), K=camera.K,
+                                 distortion=camera.distortion,  # OpenCV order k1 k2 p1 p2 k3
+                                 projector_centre_mm=scene.rig.centre_mm, projector_rotation=R,
+                                 ray_direction=projector.beam_direction @ R.T,  # (127, 3) unit, camera frame
+                                 centre_wavelength_nm=projector.centre_wavelength_nm)
 
 
 def _first_hits(mesh: trimesh.Trimesh, origins: np.ndarray, directions: np.ndarray):

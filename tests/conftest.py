@@ -3,13 +3,24 @@ from __future__ import annotations
 
 import pytest
 
+from slio.filters import load_filter_set
 from slsim.camera import CameraConfig
-from slsim.filters import load_filter_set
 from slsim.projector import Projector
 from slsim.scene import scene_from_dict
 
+#: the provenance header a filter or data CSV must start with (slio.datafile), for files the tests write
+CSV_PROVENANCE = "# source: test\n# units: transmission, fraction 0-1\n# licence: CC0-1.0\n# kind: measured\n"
+
 # 256 x 192 keeps the 60 deg field of view: spots are ~3 px in radius, enough for sub-pixel tests.
 SMALL_CAMERA = CameraConfig(width_px=256, height_px=192)
+
+
+def spec_of(scene, camera, filter_set, settings, *, projector=None, sensor=None, **fields):
+    """The slsim FrameSpec of a built Scene (its table), a CameraConfig, a FilterSet and RenderSettings."""
+    from slsim.spec import FrameSpec
+
+    return FrameSpec(scene=scene.record, camera=camera, filter_set=filter_set.record, render=settings, sensor=sensor,
+                     **({} if projector is None else {"probe": projector.config}), **fields)
 
 
 def plane_scene(*, tilt_deg: float = 0.0, z_mm: float = 100.0, albedo: float = 0.8):
@@ -38,4 +49,7 @@ def projector() -> Projector:
 
 @pytest.fixture(scope="session")
 def ms8():
-    return load_filter_set("ms8")
+    """The 8-band set on the simulator's wavelength grid (as the renderer and the sensor take it)."""
+    from slsim.grid import on_grid
+
+    return on_grid(load_filter_set("ms8"))
