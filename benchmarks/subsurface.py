@@ -41,7 +41,7 @@ CROP_PX = 64         # crop camera around a rendered spot: 64 px, each r90 / 5 w
 
 
 def slab_validation(samples: int) -> list[dict]:
-    from slsim.render import thick_slab_reflectance
+    from slsim.meters import thick_slab_reflectance
 
     rows = []
     for name in PRESETS:
@@ -111,7 +111,7 @@ def spot_spread(samples: int) -> list[dict]:
     adding-doubling R_d it is normalised to. "rendered": r90 of the diffusion-mode spot as rendered
     on a slab (includes the beam's footprint, ~0.5 mm). Dim rows get more paths (``_sample_boost``).
     """
-    from slsim.render import spot_energy_fraction
+    from slsim.meters import spot_energy_fraction
 
     rows = []
     for preset in PRESETS:

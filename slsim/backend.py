@@ -92,7 +92,7 @@ def select_variant(preference: str | tuple[str, ...] | None = None) -> str:
                                    + ("" if llvm else " (no libLLVM >= 16 was found)"))
             continue
         mi.set_variant(variant)
-        from slsim import render  # the plugins need the variant set
-        render.register_plugins()
+        from slsim import mitsuba_scene  # the plugins need the variant set
+        mitsuba_scene.register_plugins()
         return variant
     raise BackendError(f"none of the variants {candidates} can run: {_INSTALL_HINT}")

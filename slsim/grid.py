@@ -16,6 +16,8 @@ WAVELENGTH_STEP_NM = 0.1
 #: (L,) float64, nm: the grid itself.
 WAVELENGTH_GRID_NM = np.round(
     np.arange(WAVELENGTH_MIN_NM, WAVELENGTH_MAX_NM + WAVELENGTH_STEP_NM / 2, WAVELENGTH_STEP_NM), 6)
+#: number of intervals between grid points (L - 1): the bins of tabulated sampling densities
+WAVELENGTH_BINS = WAVELENGTH_GRID_NM.size - 1
 
 
 def resample(wavelength_nm: np.ndarray, values: np.ndarray) -> np.ndarray:

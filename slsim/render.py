@@ -1,8 +1,7 @@
-"""Mitsuba 3 spectral rendering of the probe's spot pattern (all Mitsuba code of slsim lives here).
+"""Mitsuba 3 spectral rendering of the probe's spot pattern: the estimators (``render_image``).
 
-* ``ProjectorEmitter``: one delta-position emitter for the whole probe. For a direction it finds the
-  nearest beam on the hexagonal tangent-plane lattice analytically and returns that fibre's
-  spectrum times the beam profile (no 127-light selection variance).
+The scene they render is slsim.mitsuba_scene's (the probe's emitter plugin, materials, lights).
+
 * Spectral estimator ``"fibre"`` (default): each camera ray is intersected with the scene first;
   if its primary hit lies inside a beam, 3 of its 4 wavelengths are drawn from that fibre's
   spectrum and 1 from a defensive density (projector emission + film sensitivity), weighted by
@@ -32,273 +31,14 @@ from slio.progress import Progress
 from slio.validate import ConfigError
 from slsim.camera import UNDISTORT_ITERATIONS, CameraConfig
 from slsim.diffusion import beam_profiles
-from slsim.grid import WAVELENGTH_GRID_NM, WAVELENGTH_MAX_NM, WAVELENGTH_MIN_NM, WAVELENGTH_STEP_NM, on_grid
-from slsim.projector import N_RINGS, Projector
-from slsim.scene import Rig, Scene
+from slsim.grid import WAVELENGTH_BINS, WAVELENGTH_GRID_NM, WAVELENGTH_MIN_NM, WAVELENGTH_STEP_NM, on_grid
+from slsim.mitsuba_scene import BeamLattice, build_scene, lerp_table
+from slsim.projector import Projector
+from slsim.scene import Scene
 from slsim.settings import RenderSettings
-from slsim.spectra import load_white_light
-from slsim.tissue import Material, TissueOptics
 
-_N_BINS = WAVELENGTH_GRID_NM.size - 1
+
 _DEFENSIVE_ROW = 127  # row of the defensive distribution in the sampling tables
-_SQRT3_2 = float(np.sqrt(3) / 2)
-
-
-# ------------------------------------------------------------------------------------------------
-# The projector emitter
-# ------------------------------------------------------------------------------------------------
-def _lerp_table(table: mi.Float, row: mi.UInt32, wavelength: mi.Float, active: mi.Bool) -> mi.Float:
-    """Linear interpolation of grid-tabulated rows (row * L + j) at ``wavelength`` nm; 0 off the grid."""
-    pos = (wavelength - WAVELENGTH_MIN_NM) / WAVELENGTH_STEP_NM
-    active = active & (pos >= 0) & (pos <= _N_BINS)
-    j = mi.UInt32(dr.clip(dr.floor(pos), 0, _N_BINS - 1))
-    frac = pos - mi.Float(j)
-    base = row * (_N_BINS + 1) + j
-    lo = dr.gather(mi.Float, table, base, active)
-    hi = dr.gather(mi.Float, table, base + 1, active)
-    return dr.select(active, dr.fma(frac, hi - lo, lo), 0.0)
-
-
-class BeamLattice:
-    """The probe's beams as drjit data: pose, hexagonal tangent-plane lattice and fibre spectra."""
-
-    def __init__(self, projector: Projector, rig: Rig):
-        R = rig.rotation
-        self.centre = mi.Point3f(*(float(v) for v in rig.centre_mm))
-        self.axes = [mi.Vector3f(*(float(v) for v in R[:, k])) for k in range(3)]
-        self.pitch = float(projector.angular_pitch)
-        self.inv_support2 = float(1.0 / projector.support_radius**2)
-        self.inv_norm = float(1.0 / projector.profile_norm)
-        self.lattice = mi.Int32(projector.lattice_table)
-        powered = np.where(projector.fibre_power_w > 0, np.arange(len(projector.fibre_power_w)), -1)
-        self.powered = mi.Int32(powered.astype(np.int32))
-        self.spectra = mi.Float(projector.fibre_spectra_w_per_nm.astype(np.float32).ravel())
-
-    def nearest_beam(self, direction: mi.Vector3f, active: mi.Bool, within_support: bool = True):
-        """World direction from the projector centre (any length) -> (fibre id, rho^2, valid).
-
-        The nearest point of the hexagonal tangent-plane lattice by cube rounding of axial
-        coordinates; rho is the offset from that beam's axis over the support radius. valid: a
-        powered fibre is nearest and, with ``within_support``, the direction lies inside its beam.
-        """
-        lx, ly, lz = (dr.dot(direction, a) for a in self.axes)
-        active = active & (lz > 1e-6 * dr.norm(direction))
-        tx, ty = lx / lz, ly / lz
-        r_f = ty / (self.pitch * _SQRT3_2)
-        q_f = tx / self.pitch - 0.5 * r_f
-        s_f = -q_f - r_f
-        q, r, s = dr.round(q_f), dr.round(r_f), dr.round(s_f)
-        dq, dr_, ds = dr.abs(q - q_f), dr.abs(r - r_f), dr.abs(s - s_f)
-        fix_q = (dq > dr_) & (dq > ds)
-        fix_r = ~fix_q & (dr_ > ds)
-        q = dr.select(fix_q, -r - s, q)
-        r = dr.select(fix_r, -q - s, r)
-        active &= (dr.abs(q) <= N_RINGS) & (dr.abs(r) <= N_RINGS) & (dr.abs(q + r) <= N_RINGS)
-        index = mi.UInt32(q + N_RINGS) + (2 * N_RINGS + 1) * mi.UInt32(r + N_RINGS)
-        fibre = dr.gather(mi.Int32, self.lattice, index, active)
-        active &= fibre >= 0
-        fibre = dr.gather(mi.Int32, self.powered, mi.UInt32(dr.select(active, fibre, 0)), active)
-        active &= fibre >= 0
-        ox = tx - self.pitch * (q + 0.5 * r)
-        oy = ty - self.pitch * _SQRT3_2 * r
-        rho2 = (ox * ox + oy * oy) * self.inv_support2
-        return fibre, rho2, (active & (rho2 < 1.0)) if within_support else active
-
-    def intensity(self, direction: mi.Vector3f, wavelengths: mi.Spectrum, active: mi.Bool) -> mi.Spectrum:
-        """I(d, lambda) in W/(sr nm) for unit world directions leaving the projector centre.
-
-        I = S_i(lambda) f(rho) / (norm cos^3 theta), as ``Projector.intensity_w_per_sr_nm``.
-        """
-        fibre, rho2, active = self.nearest_beam(direction, active)
-        cos_theta = dr.dot(direction, self.axes[2])
-        profile = dr.square(1.0 - rho2) * self.inv_norm / (cos_theta * cos_theta * cos_theta)
-        row = mi.UInt32(dr.select(active, fibre, 0))
-        values = [_lerp_table(self.spectra, row, wavelengths[k], active) for k in range(4)]
-        return mi.Spectrum(*values) * dr.select(active, profile, 0.0)
-
-
-class ProjectorEmitter(mi.Emitter):
-    """The probe as one Mitsuba emitter: a point at the projector centre with 127 narrow beams."""
-
-    def __init__(self, props: mi.Properties, projector: Projector | None = None, rig: Rig | None = None):
-        super().__init__(props)
-        self.m_flags = mi.EmitterFlags.DeltaPosition
-        self.beams = BeamLattice(projector or Projector(), rig or Rig())
-
-    def sample_direction(self, it, sample, active=True):
-        ds = dr.zeros(mi.DirectionSample3f)
-        to_emitter = mi.Vector3f(self.beams.centre - it.p)
-        dist2 = dr.squared_norm(to_emitter)
-        ds.dist = dr.sqrt(dist2)
-        ds.d = to_emitter / ds.dist
-        ds.p = self.beams.centre
-        ds.time = it.time
-        ds.pdf = 1.0
-        ds.delta = True
-        ds.emitter = mi.EmitterPtr(self)
-        weight = self.beams.intensity(-ds.d, it.wavelengths, mi.Bool(active)) / dist2
-        return ds, weight
-
-    def pdf_direction(self, it, ds, active=True):
-        return mi.Float(0.0)
-
-    def eval(self, si, active=True):
-        return mi.Spectrum(0.0)  # a delta light cannot be hit
-
-    def sample_ray(self, time, sample1, sample2, sample3, active=True):
-        raise NotImplementedError("ProjectorEmitter supports camera-side integrators (path, volpath) only")
-
-    def to_string(self):
-        return "ProjectorEmitter[127 beams]"
-
-
-def register_plugins() -> None:
-    """Register ``slsim_projector`` (default probe and rig) with Mitsuba; idempotent."""
-    mi.register_emitter("slsim_projector", lambda props: ProjectorEmitter(props))
-
-
-# ------------------------------------------------------------------------------------------------
-# Scene assembly: materials, media, lights
-# ------------------------------------------------------------------------------------------------
-#: Media and albedo spectra are tabulated on this grid; it covers the film's whole range (volpath
-#: returns NaN for a wavelength outside a medium's spectrum).
-_MATERIAL_GRID_NM = np.arange(WAVELENGTH_MIN_NM, WAVELENGTH_MAX_NM + 1e-9, 5.0)
-#: Media: path length cap chosen so that the largest single-scattering albedo a gives a^depth < this.
-_VOLUMETRIC_TRUNCATION = 1e-3
-#: The endoscope's white light: a point source beside the lens (camera frame, mm).
-WHITE_LIGHT_POSITION_MM = (0.0, -3.0, 0.0)
-
-
-def _irregular(values: np.ndarray) -> dict:
-    return {"type": "irregular", "wavelengths": ",".join(f"{w:g}" for w in _MATERIAL_GRID_NM),
-            "values": ",".join(f"{v:.7g}" for v in values)}
-
-
-def _specular_lobe(tissue: TissueOptics, weight: float = 1.0) -> dict:
-    """The wet surface's GGX reflection, scaled by ``weight`` (a mirror-white conductor lobe)."""
-    return {"type": "roughconductor", "material": "none", "distribution": "ggx", "alpha": tissue.roughness,
-            "specular_reflectance": {"type": "uniform", "value": weight}}
-
-
-def material_dicts(material: Material, *, broad_light: bool = False) -> tuple[dict, dict | None]:
-    """Mitsuba BSDF dict and interior medium dict (or None) of a material.
-
-    grey: two-sided Lambertian. Tissue, ``none``: F0 specular + (1 - F0) Lambertian with
-    ``lambertian_albedo``; ``diffusion``: the F0 specular lobe only (the estimator adds the
-    subsurface light of the projector's beams), or, with ``broad_light`` (the white light alone),
-    as ``none``: under broad illumination the radial profile integrates out to the same albedo;
-    ``volumetric``: an index-matched (null) boundary blended with the F0 specular
-    lobe, and a homogeneous medium (mu_t in mm^-1, single-scattering albedo, HG phase) inside.
-    """
-    if material.tissue is None:
-        return {"type": "twosided", "bsdf": {"type": "diffuse", "reflectance": {"type": "uniform",
-                                                                                "value": material.albedo}}}, None
-    tissue = material.tissue
-    f0 = tissue.specular_reflectance
-    if material.subsurface == "none" or (material.subsurface == "diffusion" and broad_light):
-        diffuse = {"type": "diffuse", "reflectance": _irregular(tissue.lambertian_albedo(_MATERIAL_GRID_NM))}
-        return {"type": "twosided", "bsdf": {"type": "blendbsdf", "weight": f0, "bsdf_0": diffuse,
-                                             "bsdf_1": _specular_lobe(tissue)}}, None
-    if material.subsurface == "diffusion" and not broad_light:
-        return {"type": "twosided", "bsdf": _specular_lobe(tissue, f0)}, None
-    mu_a, mu_s = tissue.absorption_per_mm(_MATERIAL_GRID_NM), tissue.scattering_per_mm(_MATERIAL_GRID_NM)
-    medium = {"type": "homogeneous", "sigma_t": _irregular(mu_a + mu_s), "albedo": _irregular(mu_s / (mu_a + mu_s)),
-              "phase": {"type": "hg", "g": tissue.anisotropy}}
-    return {"type": "blendbsdf", "weight": f0, "bsdf_0": {"type": "null"}, "bsdf_1": _specular_lobe(tissue)}, medium
-
-
-def volumetric_max_depth(scene: Scene, settings: RenderSettings) -> int:
-    """Path vertex cap for media: ``settings.volumetric_max_depth`` or the depth at which the most
-    scattering medium's albedo^depth falls below _VOLUMETRIC_TRUNCATION. Russian roulette is off: with
-    the throughput weighted by the albedo the cap already ends the paths, and one run with volpath's
-    roulette (2^16 paths, albedo 0.99, g 0.9) read a thick slab 5 % low (not re-examined)."""
-    if settings.volumetric_max_depth is not None:
-        return settings.volumetric_max_depth
-    return _depth_for_albedo(max(float(np.max(_single_scattering_albedo(s.material.tissue, _MATERIAL_GRID_NM)))
-                                 for s in scene.shapes if s.material.needs_medium))
-
-
-def _single_scattering_albedo(tissue: TissueOptics, wavelength_nm) -> np.ndarray:
-    mu_s = tissue.scattering_per_mm(wavelength_nm)
-    return mu_s / (mu_s + tissue.absorption_per_mm(wavelength_nm))
-
-
-def _depth_for_albedo(albedo: float) -> int:
-    """Path vertex cap at which albedo^depth < _VOLUMETRIC_TRUNCATION (64 .. 200 000)."""
-    return int(np.clip(np.ceil(np.log(_VOLUMETRIC_TRUNCATION) / np.log(albedo)), 64, 200_000))
-
-
-def _mitsuba_mesh(name: str, mesh, material: Material, smooth: bool, broad_light: bool) -> mi.Mesh:
-    bsdf, medium = material_dicts(material, broad_light=broad_light)
-    props = mi.Properties()
-    props["bsdf"] = mi.load_dict(bsdf)
-    if medium is not None:
-        props["interior"] = mi.load_dict(medium)
-    m = mi.Mesh(name, len(mesh.vertices), len(mesh.faces), props=props, has_vertex_normals=smooth)
-    params = mi.traverse(m)
-    params["vertex_positions"] = mi.Float(np.asarray(mesh.vertices, dtype=np.float32).ravel())
-    params["faces"] = mi.UInt32(np.asarray(mesh.faces, dtype=np.uint32).ravel())
-    if smooth:
-        params["vertex_normals"] = mi.Float(np.asarray(mesh.vertex_normals, dtype=np.float32).ravel())
-    params.update()
-    return m
-
-
-def white_light(settings: RenderSettings) -> dict:
-    """The endoscope light: an isotropic point source, I(lambda) = P s(lambda) / (4 pi int s), W/(sr nm)."""
-    sd = load_white_light()
-    density = np.interp(_MATERIAL_GRID_NM, sd.wavelength_nm, sd.column("relative_power"))
-    density = density / np.trapezoid(density, _MATERIAL_GRID_NM) * settings.white_light_power_w / (4 * np.pi)
-    return {"type": "point", "position": list(WHITE_LIGHT_POSITION_MM), "intensity": _irregular(density)}
-
-
-def _spot_emitters(projector: Projector, rig: Rig) -> dict:
-    """The baseline: 127 built-in ``spot`` emitters with the same axes, spectra and beam size."""
-    emitters = {}
-    directions = projector.beam_direction @ rig.rotation.T
-    cutoff = float(np.degrees(np.arctan(projector.support_radius)))
-    keep = np.flatnonzero(projector.fibre_spectra_w_per_nm.max(axis=0) > 0)
-    grid = WAVELENGTH_GRID_NM[keep[0]:keep[-1] + 1:10]  # 1 nm is ample for the baseline
-    for i, d in enumerate(directions):
-        if projector.fibre_power_w[i] <= 0:
-            continue
-        values = np.interp(grid, WAVELENGTH_GRID_NM, projector.fibre_spectra_w_per_nm[i]) / projector.profile_norm
-        up = [0.0, 1.0, 0.0] if abs(d[1]) < 0.9 else [1.0, 0.0, 0.0]
-        emitters[f"spot{i:03d}"] = {
-            "type": "spot", "cutoff_angle": cutoff, "beam_width": 0.5 * cutoff,
-            "to_world": mi.ScalarTransform4f().look_at(origin=rig.centre_mm.tolist(),
-                                                       target=(rig.centre_mm + d).tolist(), up=up),
-            "intensity": {"type": "irregular", "wavelengths": ",".join(f"{w:.2f}" for w in grid),
-                          "values": ",".join(f"{v:.6g}" for v in values)},
-        }
-    return emitters
-
-
-def build_scene(scene: Scene, projector: Projector, settings: RenderSettings,
-                sensor: dict | None = None) -> tuple[mi.Scene, list]:
-    """The Mitsuba scene: meshes, lights, integrator (path; volpath with media). Returns (scene, keep-alive)."""
-    keep_alive = []
-    if any(s.material.needs_medium for s in scene.shapes):
-        depth = volumetric_max_depth(scene, settings)
-        integrator = {"type": "volpath", "max_depth": depth, "rr_depth": depth}
-    else:
-        integrator = {"type": "path", "max_depth": settings.max_depth}
-    d = {"type": "scene", "integrator": integrator}
-    for i, shape in enumerate(scene.shapes):  # keys name the shapes: DiffusionTerm reads them back
-        d[f"shape{i:02d}"] = _mitsuba_mesh(shape.name, shape.mesh, shape.material, shape.smooth,
-                                           broad_light=settings.illumination == "white")
-    if settings.illumination != "white":
-        if settings.emitter == "projector":
-            emitter = ProjectorEmitter(mi.Properties(), projector, scene.rig)
-            keep_alive.append(emitter)
-            d["projector"] = emitter
-        else:
-            d.update(_spot_emitters(projector, scene.rig))
-    if settings.illumination != "sl":
-        d["white_light"] = white_light(settings)
-    if sensor is not None:
-        d["sensor"] = sensor
-    return mi.load_dict(d), keep_alive
 
 
 # ------------------------------------------------------------------------------------------------
@@ -387,9 +127,6 @@ class DiffusionTerm:
         return list(state[1:])
 
 
-# ------------------------------------------------------------------------------------------------
-# The fibre-guided spectral estimator
-# ------------------------------------------------------------------------------------------------
 def _cumulative(mass: np.ndarray) -> np.ndarray:
     """(R, NB) bin masses -> (R, NB + 1) normalised CDFs (exactly 0 and 1 at the ends)."""
     cdf = np.concatenate([np.zeros((mass.shape[0], 1)), np.cumsum(mass, axis=1)], axis=1)
@@ -462,17 +199,17 @@ class _FibreEstimator:
         self.integrator = mscene.integrator()
 
     def _row_pdf(self, row: mi.UInt32, wavelength: mi.Float) -> mi.Float:
-        j = mi.UInt32(dr.clip(dr.floor((wavelength - WAVELENGTH_MIN_NM) / WAVELENGTH_STEP_NM), 0, _N_BINS - 1))
-        return dr.gather(mi.Float, self.mass, row * _N_BINS + j) / WAVELENGTH_STEP_NM
+        j = mi.UInt32(dr.clip(dr.floor((wavelength - WAVELENGTH_MIN_NM) / WAVELENGTH_STEP_NM), 0, WAVELENGTH_BINS - 1))
+        return dr.gather(mi.Float, self.mass, row * WAVELENGTH_BINS + j) / WAVELENGTH_STEP_NM
 
     def _sample_row(self, row: mi.UInt32, u: mi.Float) -> mi.Float:
         """Inverse-CDF sample of row ``row`` for uniform ``u`` (binary search over the bins)."""
-        base = row * (_N_BINS + 1)
+        base = row * (WAVELENGTH_BINS + 1)
         j = mi.UInt32(0)
-        step = 1 << int(np.ceil(np.log2(_N_BINS)) - 1)
+        step = 1 << int(np.ceil(np.log2(WAVELENGTH_BINS)) - 1)
         while step >= 1:
             cand = j + step
-            ok = (cand < _N_BINS) & (dr.gather(mi.Float, self.cdf, base + cand, cand < _N_BINS) <= u)
+            ok = (cand < WAVELENGTH_BINS) & (dr.gather(mi.Float, self.cdf, base + cand, cand < WAVELENGTH_BINS) <= u)
             j = dr.select(ok, cand, j)
             step //= 2
         lo = dr.gather(mi.Float, self.cdf, base + j)
@@ -551,7 +288,7 @@ class _FibreEstimator:
         for c in range(self.n_channels):
             total = mi.Float(0.0) if subsurface is None else 4.0 * subsurface[c]
             for i in range(4):
-                total += weights[i] * _lerp_table(self.filters, mi.UInt32(c), wavelengths[i], True)
+                total += weights[i] * lerp_table(self.filters, mi.UInt32(c), wavelengths[i], True)
             totals.append(total)
         dr.eval(*totals)  # one kernel for the paths and every channel, before the per-pixel reductions
         channels = [dr.block_sum(total, s.spp) * (0.25 / s.spp) for total in totals]
@@ -618,94 +355,3 @@ def render_image(scene: Scene, camera: CameraConfig, filter_set: FilterSet, proj
     progress(1.0, "rendered")
     del keep
     return image
-
-
-
-# ------------------------------------------------------------------------------------------------
-# Validation: a thick slab's total diffuse reflectance (compared with adding-doubling by the tests)
-# ------------------------------------------------------------------------------------------------
-def _meter_film(wavelength_nm: float) -> dict:
-    """A 1 x 1 spectral film responding in +-0.05 nm around ``wavelength_nm`` (monochromatic paths)."""
-    band = f"{wavelength_nm - 0.05:g},{wavelength_nm:g},{wavelength_nm + 0.05:g}"
-    return {"type": "specfilm", "width": 1, "height": 1, "rfilter": {"type": "box"},
-            "c0": {"type": "irregular", "wavelengths": band, "values": "1,1,1"}}
-
-
-def thick_slab_reflectance(tissue: TissueOptics, wavelength_nm: float, *, samples: int = 1 << 16,
-                           boundary: str = "matched", seed: int = 0) -> float:
-    """Total reflectance of a thick slab of ``tissue`` in ``volumetric`` mode, collimated normal incidence.
-
-    A directional light of unit irradiance falls on a 10 m wide, 1 m thick box holding the
-    tissue's medium; an irradiance meter facing the slab (transparent to the light) measures the
-    exitance in a +-0.05 nm band around ``wavelength_nm`` (monochromatic paths, see
-    _FibreEstimator), divided by that of a white Lambertian slab.
-    boundary "matched": a pure index-matched (null) boundary, the case adding-doubling with n = 1
-    computes; "material": the volumetric material's own boundary (with its F0 specular term).
-    """
-    if boundary not in ("matched", "material"):
-        raise ValueError(f"boundary: expected 'matched' or 'material', got {boundary!r}")
-
-    def meter_reading(bsdf: dict, medium: dict | None, depth: int) -> float:
-        slab = {"type": "cube", "bsdf": bsdf,
-                "to_world": mi.ScalarTransform4f().translate([0, 0, -500]).scale([5000, 5000, 500])}
-        if medium is not None:
-            slab["interior"] = medium
-        scene = mi.load_dict({
-            "type": "scene", "integrator": {"type": "volpath", "max_depth": depth, "rr_depth": depth},
-            "light": {"type": "directional", "direction": [0, 0, -1], "irradiance": 1.0},
-            "slab": slab,
-            "meter": {"type": "rectangle", "bsdf": {"type": "null"},
-                      "to_world": mi.ScalarTransform4f().translate([0, 0, 1]).scale([10, 10, 1]).rotate([1, 0, 0], 180),
-                      "sensor": {"type": "irradiancemeter", "film": _meter_film(wavelength_nm),
-                                 "sampler": {"type": "independent", "sample_count": 1}}}})
-        return float(np.asarray(mi.render(scene, spp=samples, seed=seed)).ravel()[0])
-
-    material = Material(tissue=tissue, subsurface="volumetric")
-    bsdf, medium = material_dicts(material)
-    if boundary == "matched":
-        bsdf = {"type": "null"}
-    depth = _depth_for_albedo(float(_single_scattering_albedo(tissue, wavelength_nm)))
-    white = meter_reading({"type": "diffuse", "reflectance": {"type": "uniform", "value": 1.0}}, None, 4)
-    return meter_reading(bsdf, medium, depth) / white
-
-
-def spot_energy_fraction(tissue: TissueOptics, wavelength_nm: float, radius_mm: float, *, samples: int = 1 << 13,
-                         seed: int = 0) -> float:
-    """Fraction of a normally incident pencil beam's power that leaves a thick slab of ``tissue`` within
-    ``radius_mm`` of the entry point, ``volumetric`` mode, index-matched boundary.
-
-    Measured the reciprocal way, which a point-like beam cannot be (a camera path must find the
-    beam's 0.1 mm footprint by chance): by reciprocity, the radiance leaving the entry point along the
-    normal, under a Lambertian emitter of unit radiance covering the disc of ``radius_mm`` (laid just
-    above the surface), equals that fraction. A radiance meter just inside the surface looks down the
-    normal; next-event estimation to the area light does the rest. The scene is built in units of the
-    mean free path (the medium's ``scale`` = 1 / mu_t): in millimetres, the 1e-3 mm offsets beside a
-    slab metres wide were below float32 resolution and spread the measured profile several-fold.
-    """
-    mu_a, mu_s = float(tissue.absorption_per_mm(wavelength_nm)), float(tissue.scattering_per_mm(wavelength_nm))
-    mfp_mm = 1.0 / (mu_a + mu_s)
-    depth = _depth_for_albedo(mu_s / (mu_a + mu_s))
-    _, medium = material_dicts(Material(tissue=tissue, subsurface="volumetric"))
-    medium["scale"] = mfp_mm  # sigma_t = 1 per unit length at this wavelength
-    radius = min(radius_mm / mfp_mm, 2e3)  # a slab 5e3 mfp wide and 2e3 deep: semi-infinite to the light
-
-    def meter_scene(disc_radius: float, *, inside: bool) -> mi.Scene:
-        d = {"type": "scene", "integrator": {"type": "volpath", "max_depth": depth, "rr_depth": depth},
-             "light": {"type": "disk", "emitter": {"type": "area", "radiance": 1.0},
-                       "bsdf": {"type": "diffuse", "reflectance": 0.0},
-                       "to_world": mi.ScalarTransform4f().translate([0, 0, 1e-2]).scale([disc_radius, disc_radius, 1])
-                       .rotate([1, 0, 0], 180)},
-             "meter": {"type": "radiancemeter", "origin": [0, 0, -1e-2], "direction": [0, 0, -1 if inside else 1],
-                       "film": _meter_film(wavelength_nm),
-                       "sampler": {"type": "independent", "sample_count": 1}}}
-        if inside:
-            d["tissue"] = medium
-            d["slab"] = {"type": "cube", "bsdf": {"type": "null"}, "interior": {"type": "ref", "id": "tissue"},
-                         "to_world": mi.ScalarTransform4f().translate([0, 0, -1e3]).scale([2.5e3, 2.5e3, 1e3])}
-            d["meter"]["medium"] = {"type": "ref", "id": "tissue"}
-        return mi.load_dict(d)
-
-    reading = float(np.asarray(mi.render(meter_scene(radius, inside=True), spp=samples, seed=seed)).ravel()[0])
-    # calibration: the same meter looking up at the emitter, no slab
-    white = float(np.asarray(mi.render(meter_scene(1.0, inside=False), spp=16)).ravel()[0])
-    return reading / white

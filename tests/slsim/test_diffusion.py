@@ -56,7 +56,7 @@ def test_red_spots_spread_more_than_blue(preset):
 def test_volumetric_encircled_energy_matches_the_diffusion_radius(variant):
     # the acceptance, at one wavelength: the volumetric medium's encircled fraction at the diffusion
     # profile's r90, measured the reciprocal way (2^13 paths: ~1 % noise), is 0.9 within 0.05
-    from slsim.render import spot_energy_fraction
+    from slsim.meters import spot_energy_fraction
 
     tissue, wl = load_tissue("bowel_mucosa_porcine"), 650.0
     r90 = energy_radius_mm(0.9, **_medium(tissue, wl))

@@ -15,6 +15,7 @@ from slsim.camera import CAMERAS_DIR, CameraConfig
 from slio.validate import ConfigError
 from slio.filters import load_filter_set
 from slsim.grid import WAVELENGTH_GRID_NM, on_grid
+from slsim.photon_transfer import photon_transfer
 from slsim.spectra import SPECTRA_DIR
 
 SENSOR = S.SensorConfig()
@@ -61,7 +62,7 @@ def test_photon_transfer_recovers_gain_read_noise_and_dark_current():
     shape = (512, 512)
     exposures = list(np.geomspace(0.01, 1.0, 10)) + [1.5, 2.0]
     flat = np.full(shape, 0.7 * SENSOR.full_well_e / 1.0, dtype=np.float32)
-    ptc = S.photon_transfer(_pairs(flat, exposures, SENSOR, 0), _pairs(np.zeros(shape), exposures, SENSOR, 100))
+    ptc = photon_transfer(_pairs(flat, exposures, SENSOR, 0), _pairs(np.zeros(shape), exposures, SENSOR, 100))
     # 3 % / 5 %: the issue's acceptance; the estimates' own scatter at 262k pixels is ~0.3 %.
     assert ptc.gain_dn_per_e == pytest.approx(SENSOR.system_gain_dn_per_e, rel=0.03)
     assert ptc.read_noise_e == pytest.approx(SENSOR.read_noise_e, rel=0.05)

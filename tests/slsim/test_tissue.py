@@ -111,7 +111,7 @@ def test_volumetric_slab_matches_adding_doubling(variant, name, wavelength_nm):
     # Mitsuba volpath, thick slab, index-matched boundary, collimated normal light vs iadpython (n = 1).
     # 2^16 paths: per-path standard deviation measured ~1.9 R (albedo 0.995, g 0.9), i.e. <= 1.4 %
     # relative error of the mean here: 5 % (the acceptance) is > 3.5 sigma.
-    from slsim.render import thick_slab_reflectance
+    from slsim.meters import thick_slab_reflectance
 
     tissue = load_tissue(name)
     rendered = thick_slab_reflectance(tissue, wavelength_nm, samples=1 << 16, seed=1)
@@ -121,7 +121,7 @@ def test_volumetric_slab_matches_adding_doubling(variant, name, wavelength_nm):
 def test_none_mode_albedo_matches_the_volumetric_boundary(variant):
     # the volumetric material's own boundary (null + F0 specular) vs the closed form behind the
     # Lambertian albedo: F0 (the meter sees the specular reflection too) + (1 - F0)^2 R_d / (1 - F0 R_d)
-    from slsim.render import thick_slab_reflectance
+    from slsim.meters import thick_slab_reflectance
 
     tissue = load_tissue("silicone_heart_phantom")  # g = 0.7: the least noisy preset (~0.3 % at 2^15)
     f0, r_d = tissue.specular_reflectance, float(tissue.total_diffuse_reflectance(600.0))
