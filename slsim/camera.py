@@ -116,6 +116,11 @@ class CameraConfig:
         d = np.column_stack([xy, np.ones(len(uv))])
         return d / np.linalg.norm(d, axis=1, keepdims=True)
 
+    def pixel_centre_rays(self) -> np.ndarray:
+        """(H * W, 3) unit rays through every pixel centre, row by row (``pixel_rays`` of the grid);
+        read-only, computed once per camera (the truth and the vignetting both need them)."""
+        return _pixel_centre_rays(self)
+
     def in_image(self, uv: np.ndarray) -> np.ndarray:
         """(N, 2) -> (N,) bool: inside the sensor area."""
         return ((uv[:, 0] >= -0.5) & (uv[:, 0] < self.width_px - 0.5)
@@ -132,13 +137,25 @@ class CameraConfig:
         return d
 
 
+def _pixel_grid(camera: CameraConfig) -> np.ndarray:
+    """(H * W, 2) float64 (u, v) of every pixel centre, row by row."""
+    v, u = np.mgrid[0:camera.height_px, 0:camera.width_px]
+    return np.column_stack([u.ravel(), v.ravel()]).astype(np.float64)
+
+
+@lru_cache(maxsize=2)
+def _pixel_centre_rays(camera: CameraConfig) -> np.ndarray:
+    rays = camera.pixel_rays(_pixel_grid(camera))
+    rays.flags.writeable = False
+    return rays
+
+
 @lru_cache(maxsize=8)
 def _relative_illumination(camera: CameraConfig) -> np.ndarray:
-    v, u = np.mgrid[0:camera.height_px, 0:camera.width_px]
-    uv = np.column_stack([u.ravel(), v.ravel()]).astype(np.float64)
+    uv = _pixel_grid(camera)
     factor = np.ones(len(uv))
     if camera.vignetting_cos4:
-        factor *= camera.pixel_rays(uv)[:, 2] ** 4
+        factor *= camera.pixel_centre_rays()[:, 2] ** 4
     v2, v4 = camera.vignetting_poly
     if v2 or v4:
         K = camera.K

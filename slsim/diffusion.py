@@ -15,12 +15,11 @@ profile applied per beam is the footprint-convolved one (``beam_profiles``).
 """
 from __future__ import annotations
 
-import os
-import tempfile
 from functools import lru_cache
-from pathlib import Path
 
 import numpy as np
+
+from slsim.cache import cached_array
 
 #: Radii in mean free paths, rho = r mu_t, of the tabulated annuli: 0, then log-spaced 1e-3 .. 1e4.
 RHO_EDGES = np.concatenate([[0.0], np.logspace(-3, 4, 141)])
@@ -78,33 +77,19 @@ def monte_carlo_exit_radii(albedo: float, anisotropy: float = 0.0, *, n_photons:
     return np.concatenate(radii) if radii else np.zeros(0)
 
 
-def cache_dir() -> Path:
-    """Where computed profile tables are kept: $SLSIM_CACHE_DIR, else $XDG_CACHE_HOME/slsim, else ~/.cache/slsim."""
-    if "SLSIM_CACHE_DIR" in os.environ:
-        return Path(os.environ["SLSIM_CACHE_DIR"])
-    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "slsim"
-
-
 @lru_cache(maxsize=None)
 def _node_profile(anisotropy: float, node: int) -> np.ndarray:
     """Unit-integral exitance per unit area (in mfp^2) on RHO_EDGES annuli, for (g, albedo node).
 
-    Deterministic (seeded), so it is also kept on disk (``cache_dir``) and computed once per machine.
+    Deterministic (seeded), so it is also kept on disk (slsim.cache) and computed once per machine.
     """
-    path = cache_dir() / f"diffusion-v{PROFILE_TABLE_VERSION}" / f"g{anisotropy:.4f}-node{node:02d}-{MC_PHOTONS}.npy"
-    if path.is_file():
-        return np.load(path)
-    radii = monte_carlo_exit_radii(1.0 - ONE_MINUS_ALBEDO_NODES[node], anisotropy, seed=MC_SEED + node)
-    counts, _ = np.histogram(radii, bins=RHO_EDGES)
-    profile = counts / max(counts.sum(), 1) / (np.pi * np.diff(RHO_EDGES ** 2))
-    try:  # atomic: a temporary file renamed into place (parallel workers may race; both write the same)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=path.parent, suffix=".npy", delete=False) as tmp:
-            np.save(tmp, profile)
-        os.replace(tmp.name, path)
-    except OSError:
-        pass  # a read-only cache only costs the recomputation
-    return profile
+    def compute() -> np.ndarray:
+        radii = monte_carlo_exit_radii(1.0 - ONE_MINUS_ALBEDO_NODES[node], anisotropy, seed=MC_SEED + node)
+        counts, _ = np.histogram(radii, bins=RHO_EDGES)
+        return counts / max(counts.sum(), 1) / (np.pi * np.diff(RHO_EDGES ** 2))
+
+    return cached_array(f"diffusion-v{PROFILE_TABLE_VERSION}/g{anisotropy:.4f}-node{node:02d}-{MC_PHOTONS}.npy", compute,
+                        shape=(len(RHO_EDGES) - 1,))
 
 
 def unit_profile(albedo: float, anisotropy: float) -> np.ndarray:

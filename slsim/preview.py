@@ -2,23 +2,40 @@
 
 Each channel is shown in the sRGB colour of its peak wavelength (so an RGB camera looks natural and
 an 8-band stack looks like the spectrum it samples); the sum is white-balanced, scaled to the
-99.9th percentile and sRGB-encoded.
+99.9th percentile and sRGB-encoded. The colour of a wavelength is read from
+``spectra/srgb_of_wavelength.csv`` (CIE 1931 observer, sRGB primaries, on the 0.1 nm grid; see its
+header), so that writing a preview needs neither colour-science nor matplotlib.
 """
 from __future__ import annotations
 
+from functools import lru_cache
 from pathlib import Path
 
-import colour
 import cv2
 import numpy as np
 
+from slsim import spectra
+
+
+@lru_cache(maxsize=1)
+def wavelength_colours() -> tuple[np.ndarray, np.ndarray]:
+    """(wavelength_nm (L,), linear sRGB (L, 3)) of spectra/srgb_of_wavelength.csv, read once."""
+    table = spectra.load_table(spectra.SRGB_FILE, ("wavelength_nm", "red", "green", "blue"))
+    return table.wavelength_nm, table.values
+
 
 def channel_colours(peak_wavelength_nm: np.ndarray) -> np.ndarray:
-    """(C,) peak wavelengths -> (C, 3) linear sRGB colours (gamut-clipped, max component 1)."""
-    cmfs = colour.MSDS_CMFS["CIE 1931 2 Degree Standard Observer"]
-    xyz = np.array([colour.wavelength_to_XYZ(float(w), cmfs) for w in peak_wavelength_nm])
-    rgb = np.clip(colour.XYZ_to_sRGB(xyz, apply_cctf_encoding=False), 0.0, None)
+    """(C,) peak wavelengths, nm -> (C, 3) linear sRGB colours (gamut-clipped, max component 1):
+    the table's row at a grid wavelength, linear between rows elsewhere."""
+    wavelength_nm, rgb_table = wavelength_colours()
+    peaks = np.asarray(peak_wavelength_nm, dtype=np.float64)
+    rgb = np.stack([np.interp(peaks, wavelength_nm, rgb_table[:, k]) for k in range(3)], axis=-1)
     return rgb / np.maximum(rgb.max(axis=1, keepdims=True), 1e-12)
+
+
+def srgb_encode(linear: np.ndarray) -> np.ndarray:
+    """The sRGB transfer function (IEC 61966-2-1) of linear values in [0, 1]."""
+    return np.where(linear <= 0.0031308, linear * 12.92, 1.055 * linear ** (1 / 2.4) - 0.055)
 
 
 def false_colour(image: np.ndarray, peak_wavelength_nm: np.ndarray) -> np.ndarray:
@@ -28,7 +45,7 @@ def false_colour(image: np.ndarray, peak_wavelength_nm: np.ndarray) -> np.ndarra
     rgb = np.tensordot(np.asarray(image, dtype=np.float64), colours, axes=([2], [0]))
     scale = np.percentile(rgb, 99.9)
     rgb = np.clip(rgb / (scale if scale > 0 else 1.0), 0.0, 1.0)
-    return np.round(255 * colour.cctf_encoding(rgb)).astype(np.uint8)
+    return np.round(255 * srgb_encode(rgb)).astype(np.uint8)
 
 
 def draw_labels(picture: np.ndarray, uv_px: np.ndarray, labels: np.ndarray) -> np.ndarray:

@@ -29,8 +29,9 @@ MS8_FILE = "ms8_filters.toml"                 # read by slio.filters ("ms8")
 QE_ICX204_FILE = "qe_icx204_modelled.csv"     # read by slsim.sensor (cameras/*.toml name it)
 HAEMOGLOBIN_FILE = "haemoglobin_prahl.csv"    # read by slsim.tissue
 WHITE_LIGHT_FILE = "white_light_d65.csv"
+SRGB_FILE = "srgb_of_wavelength.csv"          # read by slsim.preview
 DATA_FILES: tuple[str, ...] = (SF11_FILE, SUPERCONTINUUM_FILE, RGB_FILE, MS8_FILE, QE_ICX204_FILE, HAEMOGLOBIN_FILE,
-                               WHITE_LIGHT_FILE)
+                               WHITE_LIGHT_FILE, SRGB_FILE)
 
 
 @dataclass(frozen=True)

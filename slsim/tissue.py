@@ -20,9 +20,11 @@ subsurface modes of a material use the same numbers (see ``lambertian_albedo``).
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 from dataclasses import dataclass
 from functools import lru_cache
+from importlib import metadata
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +32,7 @@ import numpy as np
 from slio.errors import InputError
 from slio.datafile import read_provenance
 from slio.validate import ConfigError, as_float, check_keys, read_toml
+from slsim.cache import cached_array
 from slsim.grid import WAVELENGTH_MAX_NM, WAVELENGTH_MIN_NM
 from slsim.spectra import HAEMOGLOBIN_FILE, load_table
 
@@ -133,8 +136,7 @@ class TissueOptics:
         wl = np.atleast_1d(np.asarray(wavelength_nm, dtype=np.float64))
         mu_a, mu_s = self.absorption_per_mm(wl), self.scattering_per_mm(wl)
         albedo = mu_s / (mu_s + mu_a)
-        out = np.array([_adding_doubling_reflectance(round(float(a), 7), self.anisotropy) for a in albedo])
-        return out.reshape(np.shape(wavelength_nm))
+        return adding_doubling_reflectances(albedo, self.anisotropy).reshape(np.shape(wavelength_nm))
 
     def diffuse_reflectance_through_surface(self, wavelength_nm) -> np.ndarray:
         """Total diffuse reflectance through the F0 surface: (1 - F0)^2 R_d / (1 - F0 R_d).
@@ -152,6 +154,26 @@ class TissueOptics:
         A = ``diffuse_reflectance_through_surface`` / (1 - F0) = (1 - F0) R_d / (1 - F0 R_d).
         """
         return self.diffuse_reflectance_through_surface(wavelength_nm) / (1.0 - self.specular_reflectance)
+
+
+def adding_doubling_reflectances(albedo: np.ndarray, anisotropy: float) -> np.ndarray:
+    """(N,) thick-slab R_d of single-scattering albedos (rounded to 7 digits) and one anisotropy g.
+
+    Adding-doubling costs ~10 ms a value; a tissue needs one per fibre and per material-grid
+    wavelength, for every frame. So each set of values is kept on disk (slsim.cache, keyed by the
+    rounded albedos, g and iadpython's version) and in the process: a frame of a known tissue and
+    probe computes none.
+    """
+    rounded = tuple(round(float(a), 7) for a in np.ravel(albedo))
+    key = hashlib.sha256(repr((rounded, float(anisotropy), _iadpython_version())).encode()).hexdigest()[:32]
+    return cached_array(f"reflectance-v1/{key}.npy",
+                        lambda: np.array([_adding_doubling_reflectance(a, anisotropy) for a in rounded]),
+                        shape=(len(rounded),))
+
+
+@lru_cache(maxsize=1)
+def _iadpython_version() -> str:
+    return metadata.version("iadpython")
 
 
 @lru_cache(maxsize=4096)

@@ -123,8 +123,7 @@ def pixel_truth(scene: Scene, camera: CameraConfig, projector: Projector,
     """Depth, normal and direct-illumination label through every pixel centre."""
     mesh = scene.combined_mesh() if mesh is None else mesh
     H, W = camera.height_px, camera.width_px
-    v, u = np.mgrid[0:H, 0:W]
-    rays = camera.pixel_rays(np.column_stack([u.ravel(), v.ravel()]).astype(np.float64))
+    rays = camera.pixel_centre_rays()
     tri, loc = _first_hits(mesh, np.zeros_like(rays), rays)
     hits = tri >= 0
     depth = np.where(hits, loc[:, 2], np.nan)
