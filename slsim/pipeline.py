@@ -19,6 +19,7 @@ import numpy as np
 from slio.filters import filter_set_from_record
 from slio.frame import ELECTRON_UNITS, RADIANCE_UNITS, Frame, save_frame
 from slio.progress import Progress
+from slio.timing import NO_STAGES, Stages
 from slio.validate import ConfigError, read_toml
 from slsim import backend, bayer, preview, shapes, spectra
 from slsim import sensor as sensor_model
@@ -60,7 +61,8 @@ def _band_seed(seed: int, exposure: int) -> int:
     return (seed * 1_000_003 + exposure) % (2**31)
 
 
-def make_frame(spec: FrameSpec, *, variant: str | None = None, progress: Progress | None = None) -> Frame:
+def make_frame(spec: FrameSpec, *, variant: str | None = None, progress: Progress | None = None,
+               stages: Stages = NO_STAGES) -> Frame:
     """Render and label the frame of ``spec``.
 
     ``spec.capture``: one snapshot, or one exposure per channel (filter wheel) at the capture frame
@@ -69,15 +71,17 @@ def make_frame(spec: FrameSpec, *, variant: str | None = None, progress: Progres
     (``spec.exposure_s`` None: auto-exposure per exposure). ``variant`` as in backend.select_variant.
     ``spec.white_image``: also render the scene under the endoscope's white light alone (projector off,
     all channels at once, the first exposure's pose) into ``white_image`` (and ``white_image_dn``
-    through the sensor, auto-exposed on its own): the calibration and texture image.
+    through the sensor, auto-exposed on its own): the calibration and texture image. ``stages``:
+    records the wall and CPU seconds of scene, render, truth, white light and sensor (slio.timing).
     """
     chosen = backend.select_variant(variant)
     from slsim.render import render_image  # needs the variant set
 
-    scene = built_scene(spec.scene, source="frame spec: scene")
+    with stages("scene"):
+        scene = built_scene(spec.scene, source="frame spec: scene")
+        filter_set = on_grid(filter_set_from_record(spec.filter_set, where="frame spec: filter_set"))
+        projector = _projector(spec.probe)
     camera, settings, capture, sensor = spec.camera, spec.render, spec.capture, spec.sensor
-    filter_set = on_grid(filter_set_from_record(spec.filter_set, where="frame spec: filter_set"))
-    projector = _projector(spec.probe)
     progress = progress or (lambda fraction, message: None)
     mode = capture.resolve(filter_set.spec)
     everything = list(range(filter_set.n_channels))
@@ -94,14 +98,18 @@ def make_frame(spec: FrameSpec, *, variant: str | None = None, progress: Progres
         def report(fraction: float, message: str, p: int = p) -> None:
             progress((p + fraction) / len(passes), f"pass {p + 1}/{len(passes)}: {message}")
 
-        image[..., channels] = render_image(moved, camera, rendered_set.subset(channels), projector,
-                                            replace(settings, seed=_band_seed(settings.seed, p)), report)
-        mesh = moved.combined_mesh()
-        truth_at[time_s] = (spot_truth(moved, camera, projector, mesh), pixel_truth(moved, camera, projector, mesh))
+        with stages("render"):
+            image[..., channels] = render_image(moved, camera, rendered_set.subset(channels), projector,
+                                                replace(settings, seed=_band_seed(settings.seed, p)), report)
+        with stages("truth"):
+            mesh = moved.combined_mesh()
+            truth_at[time_s] = (spot_truth(moved, camera, projector, mesh),
+                                pixel_truth(moved, camera, projector, mesh))
     if spec.white_image:
-        white = render_image(scene.at_time(times[0]), camera, rendered_set, projector,
-                             replace(settings, illumination="white", seed=_band_seed(settings.seed, 2000)),
-                             lambda fraction, message: progress(1.0, f"white light: {message}"))
+        with stages("white light"):
+            white = render_image(scene.at_time(times[0]), camera, rendered_set, projector,
+                                 replace(settings, illumination="white", seed=_band_seed(settings.seed, 2000)),
+                                 lambda fraction, message: progress(1.0, f"white light: {message}"))
     truths = [(t, *truth_at[t if scene.motion is not None else 0.0]) for t in times]
     _, spots, pixels = truths[0]
     record = {"record_version": RECORD_VERSION, "variant": chosen, "versions": package_versions(), **spec.to_dict()}
@@ -113,12 +121,14 @@ def make_frame(spec: FrameSpec, *, variant: str | None = None, progress: Progres
                         band_label=np.stack([p.label for _, _, p in truths]))
     units = RADIANCE_UNITS
     if sensor is not None:
-        image, sensor_arrays = _expose(image, groups, camera, sensor, spec.exposure_s, settings.seed, mode)
-        optional.update(sensor_arrays)
-        units = ELECTRON_UNITS
-        if spec.white_image:
-            white, white_arrays = _expose(white, [everything], camera, sensor, None, settings.seed + 1, "snapshot")
-            optional["white_image_dn"] = white_arrays["image_dn"]
+        with stages("sensor"):
+            image, sensor_arrays = _expose(image, groups, camera, sensor, spec.exposure_s, settings.seed, mode)
+            optional.update(sensor_arrays)
+            units = ELECTRON_UNITS
+            if spec.white_image:
+                white, white_arrays = _expose(white, [everything], camera, sensor, None, settings.seed + 1,
+                                              "snapshot")
+                optional["white_image_dn"] = white_arrays["image_dn"]
     if spec.white_image:
         optional["white_image"] = white
     return Frame(image=image, channels=filter_set.names, depth_mm=pixels.depth_mm, normal=pixels.normal,
@@ -158,28 +168,31 @@ def render_record(record: dict, *, progress: Progress | None = None) -> Frame:
                       progress=progress)
 
 
-def write_frame(frame: Frame, out_dir: str | Path, *, overwrite: bool = False) -> Path:
-    """Save a frame (slio.frame.save_frame) with its previews and the ground-truth mesh of its scene."""
-    filter_set = on_grid(filter_set_from_record(frame.record["filter_set"]))
-    peaks = filter_set.peak_wavelength_nm
-    picture = preview.false_colour(frame.image, peaks)
-    visible = frame.visible
-    labelled = preview.draw_labels(picture, np.column_stack([frame.spots["u_px"], frame.spots["v_px"]])[visible],
-                                   frame.spots["fibre_id"][visible])
-    extra = {"preview.png": lambda p: preview.write_png(p, picture),
-             "labels.png": lambda p: preview.write_png(p, labelled)}
-    if frame.image_dn is not None:
-        signal_dn = frame.image_dn.astype(np.float32) - frame.record["sensor"]["black_level_dn"]
-        camera_picture = preview.false_colour(np.clip(signal_dn, 0.0, None), peaks)
-        extra["preview_dn.png"] = lambda p: preview.write_png(p, camera_picture)
-    if frame.white_image is not None:
-        white = frame.white_image if frame.white_image_dn is None else np.clip(
-            frame.white_image_dn.astype(np.float32) - frame.record["sensor"]["black_level_dn"], 0.0, None)
-        white_picture = preview.false_colour(white, peaks)
-        extra["white.png"] = lambda p: preview.write_png(p, white_picture)
-    scene = built_scene(frame.record["scene"], source="frame record: scene")
-    extra["scene.ply"] = lambda p: scene.combined_mesh().export(p)
-    return save_frame(frame, out_dir, overwrite=overwrite, extra_files=extra)
+def write_frame(frame: Frame, out_dir: str | Path, *, overwrite: bool = False, stages: Stages = NO_STAGES) -> Path:
+    """Save a frame (slio.frame.save_frame) with its previews and the ground-truth mesh of its scene.
+    ``stages``: records the seconds of the previews and of the write."""
+    with stages("previews"):
+        filter_set = on_grid(filter_set_from_record(frame.record["filter_set"]))
+        peaks = filter_set.peak_wavelength_nm
+        picture = preview.false_colour(frame.image, peaks)
+        visible = frame.visible
+        labelled = preview.draw_labels(picture, np.column_stack([frame.spots["u_px"], frame.spots["v_px"]])[visible],
+                                       frame.spots["fibre_id"][visible])
+        extra = {"preview.png": lambda p: preview.write_png(p, picture),
+                 "labels.png": lambda p: preview.write_png(p, labelled)}
+        if frame.image_dn is not None:
+            signal_dn = frame.image_dn.astype(np.float32) - frame.record["sensor"]["black_level_dn"]
+            camera_picture = preview.false_colour(np.clip(signal_dn, 0.0, None), peaks)
+            extra["preview_dn.png"] = lambda p: preview.write_png(p, camera_picture)
+        if frame.white_image is not None:
+            white = frame.white_image if frame.white_image_dn is None else np.clip(
+                frame.white_image_dn.astype(np.float32) - frame.record["sensor"]["black_level_dn"], 0.0, None)
+            white_picture = preview.false_colour(white, peaks)
+            extra["white.png"] = lambda p: preview.write_png(p, white_picture)
+        scene = built_scene(frame.record["scene"], source="frame record: scene")
+        extra["scene.ply"] = lambda p: scene.combined_mesh().export(p)
+    with stages("write"):
+        return save_frame(frame, out_dir, overwrite=overwrite, extra_files=extra)
 
 
 CALIBRATION_SCENE = Path(__file__).resolve().parents[1] / "scenes" / "calibration.toml"
