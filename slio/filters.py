@@ -38,6 +38,13 @@ BUILTIN_FILTER_SETS = {"rgb": ("rgb_nikon_d5100_npl.csv", "sensitivity"), "ms8":
 RGB_CHANNELS = ("blue", "green", "red")  # band order of "rgb" (the file's columns are red, green, blue)
 BAND_GRID_NM = np.arange(380.0, 781.0)  # 1 nm grid on which a band list is tabulated
 SHAPE_ORDERS = {"gaussian": 1, "flat_top": 4}  # super-Gaussian order m per shape
+#: A band's width, nm: at least the band grid's 1 nm step (a narrower band is not resolved there), at most
+#: 400 nm (the whole visible range: wider is no band at all).
+MIN_FWHM_NM, MAX_FWHM_NM = 1.0, 400.0
+#: Two channels whose curves make a smaller angle than this respond alike: no decoder can tell their
+#: colours apart (cosine 0.999: 2.6 deg; neighbouring ms8 bands: cosine 0.41; equal:8:400, the widest
+#: ablation: 0.985).
+MAX_CHANNEL_COSINE = 0.999
 #: The source's band (paper: 420-750 nm supercontinuum), over which equal_bands spreads its bands.
 EQUAL_BANDS_RANGE_NM = (420.0, 750.0)
 
@@ -115,7 +122,8 @@ def resample(values: np.ndarray, wavelength_nm: np.ndarray, grid_nm: np.ndarray)
 _BAND_FIELDS: dict[str, tuple[str, Callable[[Any], bool]]] = {
     "name": ("a non-empty string", lambda v: isinstance(v, str) and v != ""),
     "centre_nm": ("a finite number", is_number),
-    "fwhm_nm": ("a positive number", lambda v: is_number(v) and v > 0),
+    "fwhm_nm": (f"a width of {MIN_FWHM_NM:g}-{MAX_FWHM_NM:g} nm",
+                lambda v: is_number(v) and MIN_FWHM_NM <= v <= MAX_FWHM_NM),
     "peak": ("a number in (0, 1]", lambda v: is_number(v) and 0 < v <= 1),
     "shape": (f"one of {list(SHAPE_ORDERS)}", lambda v: isinstance(v, str) and v in SHAPE_ORDERS),
 }
@@ -236,6 +244,14 @@ def _checked(spec: str, names, wavelength_nm, transmission, kind: str, record: d
     dark = np.flatnonzero(~(transmission.max(axis=1) > 0))
     if len(dark):
         raise FilterError(f"{spec}: channel {names[int(dark[0])]!r}: expected a response > 0 somewhere")
+    unit = transmission / np.linalg.norm(transmission, axis=1, keepdims=True)
+    cosine = np.triu(unit @ unit.T, 1)
+    if cosine.max(initial=0.0) > MAX_CHANNEL_COSINE:
+        i, j = np.unravel_index(np.argmax(cosine), cosine.shape)
+        angle = np.degrees(np.arccos(min(cosine[i, j], 1.0)))
+        raise FilterError(f"{spec}: channels {names[i]!r} and {names[j]!r} respond alike (their curves are "
+                          f"{angle:.2f} deg apart, cosine {cosine[i, j]:.5f} > {MAX_CHANNEL_COSINE}): no decoder "
+                          f"can tell their colours apart")
     return FilterSet(spec=spec, names=tuple(names), wavelength_nm=wavelength_nm, transmission=transmission, kind=kind,
                      record=record)
 

@@ -41,7 +41,8 @@ from slio.atomic import write_dir_atomic
 from slio.errors import InputError
 from slio.validate import read_json
 
-__all__ = ["Frame", "FrameDirectory", "FrameFormatError", "save_frame", "load_frame", "write_npz", "FRAME_FORMAT",
+__all__ = ["Frame", "FrameDirectory", "FrameFormatError", "save_frame", "load_frame", "is_frame_dir", "write_npz",
+           "FRAME_FORMAT",
            "FRAME_VERSION", "RADIANCE_UNITS", "ELECTRON_UNITS", "REQUIRED_ARRAYS", "OPTIONAL_ARRAYS"]
 
 FRAME_FORMAT = "slsim-frame"
@@ -139,7 +140,8 @@ def save_frame(frame: Frame, out_dir: str | Path, *, overwrite: bool = False,
 
 class FrameDirectory:
     """An open frame directory: ``meta`` (frame.json, format and version checked) and its arrays,
-    read on demand by name (``array``, ``has``). Use as a context manager, or call ``close``."""
+    read on demand by name (``array``, ``has``; arrays.npz is opened on first use). Use as a context
+    manager, or call ``close``."""
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
@@ -159,13 +161,23 @@ class FrameDirectory:
         if not isinstance(channels, list) or not channels or not all(isinstance(c, str) for c in channels):
             raise FrameFormatError(f"{self.meta_path}: channels: expected a non-empty list of channel names")
         self.meta = meta
-        if not self.npz_path.is_file():
-            raise FrameFormatError(f"{self.npz_path}: not found")
-        try:
-            self._arrays = np.load(self.npz_path, allow_pickle=False)
-        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
-            raise FrameFormatError(f"{self.npz_path}: not a readable npz archive ({exc})") from None
-        self.files = frozenset(self._arrays.files)
+        self._arrays = None
+
+    def _archive(self):
+        """arrays.npz, opened on first use (frame.json alone is enough for the record)."""
+        if self._arrays is None:
+            if not self.npz_path.is_file():
+                raise FrameFormatError(f"{self.npz_path}: not found")
+            try:
+                self._arrays = np.load(self.npz_path, allow_pickle=False)
+            except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+                raise FrameFormatError(f"{self.npz_path}: not a readable npz archive ({exc})") from None
+        return self._arrays
+
+    @property
+    def files(self) -> frozenset[str]:
+        """The names of the arrays in arrays.npz."""
+        return frozenset(self._archive().files)
 
     @property
     def channels(self) -> tuple[str, ...]:
@@ -183,7 +195,7 @@ class FrameDirectory:
         if name not in self.files:
             raise FrameFormatError(f"{self.npz_path}: {name}: missing")
         try:
-            return self._arrays[name]
+            return self._archive()[name]
         except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
             raise FrameFormatError(f"{self.npz_path}: {name}: unreadable ({exc})") from None
 
@@ -193,13 +205,24 @@ class FrameDirectory:
         return [c for c in cols if f"spot_{c}" in self.files]
 
     def close(self) -> None:
-        self._arrays.close()
+        if self._arrays is not None:
+            self._arrays.close()
 
     def __enter__(self) -> FrameDirectory:
         return self
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def is_frame_dir(path: str | Path) -> bool:
+    """Whether ``path`` is a frame directory this project wrote (its frame.json says format slsim-frame):
+    what ``--force`` may replace."""
+    try:
+        meta = json.loads((Path(path) / "frame.json").read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return False
+    return isinstance(meta, dict) and meta.get("format") == FRAME_FORMAT
 
 
 def load_frame(path: str | Path) -> Frame:

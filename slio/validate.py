@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import json
+import math
 import tomllib
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -17,7 +18,7 @@ from typing import Any
 from slio.errors import InputError
 
 __all__ = ["ConfigError", "where", "check_keys", "as_float", "as_int", "as_vector", "read_text", "read_toml",
-           "read_json", "typed_fields"]
+           "read_json", "typed_fields", "check_finite_fields"]
 
 
 class ConfigError(InputError):
@@ -48,10 +49,13 @@ def check_keys(table: Mapping[str, Any], *, source: str, section: str,
 
 def as_float(value: Any, *, source: str, field: str, minimum: float | None = None,
              maximum: float | None = None, strict_min: bool = False) -> float:
-    """A number within bounds, else ConfigError naming ``source: field``."""
+    """A finite number within bounds, else ConfigError naming ``source: field`` (NaN and inf are never
+    a valid input: every comparison with NaN is false, so a bound alone would let it through)."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ConfigError(f"{where(source, field)}: expected a number, got {value!r}")
     value = float(value)
+    if not math.isfinite(value):
+        raise ConfigError(f"{where(source, field)}: expected a finite number, got {value}")
     if minimum is not None and (value <= minimum if strict_min else value < minimum):
         bound = ">" if strict_min else ">="
         raise ConfigError(f"{where(source, field)}: expected a number {bound} {minimum}, got {value}")
@@ -74,6 +78,17 @@ def as_vector(value: Any, *, source: str, field: str, length: int) -> tuple[floa
     if not isinstance(value, (list, tuple)) or len(value) != length:
         raise ConfigError(f"{where(source, field)}: expected a list of {length} numbers, got {value!r}")
     return tuple(as_float(v, source=source, field=f"{field}[{i}]") for i, v in enumerate(value))
+
+
+def check_finite_fields(config: Any, section: str) -> None:
+    """ConfigError ``section.field: expected finite numbers`` for any float field of the dataclass
+    ``config`` (or any float in a tuple field) that is NaN or infinite."""
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        numbers = value if isinstance(value, tuple) else (value,)
+        flat = [v for item in numbers for v in (item if isinstance(item, tuple) else (item,))]
+        if any(isinstance(v, float) and not math.isfinite(v) for v in flat):
+            raise ConfigError(f"{section}.{f.name}: expected finite numbers, got {value!r}")
 
 
 def read_text(path: str | Path, *, what: str = "file", where: str = "", error: type[Exception] = ConfigError) -> str:

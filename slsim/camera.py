@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from slio.errors import InputError
-from slio.validate import ConfigError, check_keys, read_toml
+from slio.validate import ConfigError, check_finite_fields, check_keys, read_toml
 
 #: Named cameras: ``cameras/NAME.toml`` with [provenance], [geometry] (this module) and [sensor] tables.
 CAMERAS_DIR = Path(__file__).resolve().parents[1] / "cameras"
@@ -56,6 +56,7 @@ class CameraConfig:
             if len(value) != length:
                 raise ConfigError(f"camera.{name}: expected {length} numbers, got {value!r}")
             object.__setattr__(self, name, tuple(float(v) for v in value))
+        check_finite_fields(self, "camera")
 
     @property
     def focal_px(self) -> float:

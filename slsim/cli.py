@@ -19,8 +19,9 @@ import argparse
 import sys
 from pathlib import Path
 
-from slio.errors import OutputExistsError, run_command
-from slio.frame import load_frame
+from slio.atomic import check_output
+from slio.errors import run_command
+from slio.frame import FrameDirectory, is_frame_dir
 from slio.progress import ProgressLine
 from slio.validate import ConfigError
 
@@ -110,8 +111,8 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _check_out(out: Path, force: bool) -> None:
-    if out.exists() and not force:
-        raise OutputExistsError(f"{out}: output directory already exists (use --force to replace it)")
+    """Before any work: --out must be new, or (with --force) a frame directory; and writable."""
+    check_output(out, force=force, owned=is_frame_dir, what="frame directory")
 
 
 def _render(args: argparse.Namespace) -> None:
@@ -130,9 +131,13 @@ def _render(args: argparse.Namespace) -> None:
                       white_image=args.white_image)
     frame = make_frame(spec, variant=args.variant, progress=ProgressLine())
     write_frame(frame, args.out, overwrite=args.force)
+    visible = int(frame.visible.sum())
     print(f"wrote {args.out}: {spec.camera.width_px}x{spec.camera.height_px}, {len(frame.channels)} channels "
-          f"({', '.join(frame.channels)}), {int(frame.visible.sum())}/127 spots visible; "
+          f"({', '.join(frame.channels)}), {visible}/127 spots visible; "
           f"picture {args.out / 'preview.png'}, labels {args.out / 'labels.png'}")
+    if visible == 0:
+        print(f"slsim: warning: {args.scene}: no spot of the probe falls on a surface the camera sees (0/127 "
+              f"visible): is the scene in front of the camera (z > 0) and of the probe?", file=sys.stderr)
 
 
 def _calibration_set(args: argparse.Namespace) -> None:
@@ -153,7 +158,9 @@ def _rerender(args: argparse.Namespace) -> None:
     from slsim.pipeline import render_record, write_frame
 
     _check_out(args.out, args.force)
-    frame = render_record(load_frame(args.frame).record, progress=ProgressLine())
+    with FrameDirectory(args.frame) as source:  # the record is all it needs: arrays.npz is not read
+        record = source.record
+    frame = render_record(record, progress=ProgressLine())
     write_frame(frame, args.out, overwrite=args.force)
     print(f"wrote {args.out}")
 
@@ -175,6 +182,8 @@ def _dataset_render(args: argparse.Namespace) -> int:
     print(f"{args.out}: {summary.complete}/{summary.frames_total} frames complete, {len(summary.failed)} failed, "
           f"{len(summary.missing)} missing; this run: {summary.rendered} frames in {summary.seconds:.1f} s "
           f"({rate:.2f} frames/s)")
+    for name, problem in list(summary.repaired.items())[:10]:
+        print(f"slsim: frame {name} was damaged ({problem}): rendered again", file=sys.stderr)
     for index, error in list(summary.failed.items())[:10]:
         print(f"slsim: frame {index} failed: {error}", file=sys.stderr)
     if summary.interrupted:

@@ -74,6 +74,7 @@ def make_frame(spec: FrameSpec, *, variant: str | None = None, progress: Progres
     through the sensor, auto-exposed on its own): the calibration and texture image. ``stages``:
     records the wall and CPU seconds of scene, render, truth, white light and sensor (slio.timing).
     """
+    spec.check_memory()
     chosen = backend.select_variant(variant)
     from slsim.render import render_image  # needs the variant set
 

@@ -21,7 +21,7 @@ import numpy as np
 from scipy.special import erf
 
 from slio.errors import InputError
-from slio.validate import ConfigError, check_keys, read_toml, typed_fields
+from slio.validate import ConfigError, check_finite_fields, check_keys, read_toml, typed_fields
 from slsim import spectra
 from slsim.grid import WAVELENGTH_GRID_NM, WAVELENGTH_STEP_NM, integrate
 
@@ -56,6 +56,7 @@ class ProjectorConfig:
     damaged_fibres: tuple[tuple[int, float], ...] = ()  # (fibre id, transmission 0..1): dim/missing spots
 
     def __post_init__(self) -> None:
+        check_finite_fields(self, "projector")
         positive = ("source_power_w", "prism_apex_deg", "lens_focal_mm", "array_pitch_um",
                     "core_diameter_um", "focus_spot_um", "bundle_pitch_um", "grin_focal_mm", "beam_blur")
         for name in positive:

@@ -114,6 +114,10 @@ class Scene:
         return mesh
 
 
+#: Plausibility bound of scene coordinates (camera frame): 10 m, far beyond any endoscopic view, and
+#: where float32 vertices (the renderer's) still resolve 1 um.
+MAX_SCENE_MM = 1.0e4
+
 #: Fields every [[shape]] table may hold besides its type's own: its name and what it is made of
 #: (exactly one of ``albedo``, a grey Lambertian paint, or ``material``, a tissue; see slsim.tissue).
 COMMON_KEYS = ("type", "name", "albedo", "material")
@@ -184,11 +188,16 @@ def _mesh_file(table: dict, source: str, field: str) -> list[Part]:
     if not path.is_file():
         raise ConfigError(f"{source}: {field}.file: mesh file not found: {path}")
     try:
+        raw = trimesh.load_mesh(path, process=False)  # as stored: processing would drop NaN vertices silently
         mesh = trimesh.load_mesh(path, process=True)
     except Exception as exc:  # trimesh raises many types for unreadable files
         raise ConfigError(f"{source}: {field}.file: cannot read mesh {path} ({exc})") from exc
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise ConfigError(f"{source}: {field}.file: {path} holds no triangle mesh")
+    bad = ~np.isfinite(np.asarray(raw.vertices)).all(axis=1)
+    if bad.any():
+        raise ConfigError(f"{source}: {field}.file: {path}: vertex {int(np.flatnonzero(bad)[0])} is not finite "
+                          f"({int(bad.sum())} of {len(bad)} vertices): expected finite coordinates, mm")
     mesh.apply_scale(as_float(table.get("scale", 1.0), source=source, field=f"{field}.scale", minimum=0,
                               strict_min=True))
     if "rotate_deg" in table:
@@ -296,6 +305,11 @@ def scene_from_dict(data: dict[str, Any], *, source: str = "<scene>") -> Scene:
         material = _shape_material(table, source, field)
         name = str(table.get("name", f"{table['type']}{i}"))
         for suffix, mesh, smooth, part_material in parts:
+            reach = float(np.max(np.abs(mesh.vertices))) if len(mesh.vertices) else 0.0
+            if not reach <= MAX_SCENE_MM:  # also NaN
+                raise ConfigError(f"{source}: {field}: the shape reaches {reach:.3g} mm from the camera: expected "
+                                  f"a scene within {MAX_SCENE_MM:g} mm (an endoscopic scene; larger coordinates "
+                                  f"overflow the renderer's float32 geometry)")
             part_material = part_material or material
             if part_material.needs_medium and not mesh.is_watertight:
                 raise ConfigError(f"{source}: {field}: subsurface 'volumetric' puts a medium inside the shape and "
@@ -304,7 +318,12 @@ def scene_from_dict(data: dict[str, Any], *, source: str = "<scene>") -> Scene:
             shapes.append(Shape(name=name + suffix, mesh=mesh, material=part_material, smooth=smooth))
     scene = Scene(name=str(data["name"]), description=str(data.get("description", "")), rig=rig,
                   shapes=tuple(shapes), record=copy.deepcopy(data), motion=_motion(data.get("motion"), source))
-    return _posed(scene, data.get("pose"), source)
+    scene = _posed(scene, data.get("pose"), source)
+    nearest_z = max(float(s.mesh.vertices[:, 2].max()) for s in scene.shapes)
+    if nearest_z <= 0:
+        raise ConfigError(f"{source}: shape: every shape lies behind the camera (largest z {nearest_z:g} mm): "
+                          f"expected a surface in front of it (the camera looks along +z)")
+    return scene
 
 
 def _posed(scene: Scene, table: dict | None, source: str) -> Scene:

@@ -97,8 +97,9 @@ class SensorConfig:
                 number = isinstance(value, (int, float)) and not isinstance(value, bool)
                 check(f.name, number and math.isfinite(value), "a finite number")
                 object.__setattr__(self, f.name, float(value))
-        check("quantum_efficiency", (spectra.SPECTRA_DIR / self.quantum_efficiency).is_file(),
-              f"a .csv file in {spectra.SPECTRA_DIR}")
+        check("quantum_efficiency", self.quantum_efficiency.endswith(".csv")
+              and (spectra.SPECTRA_DIR / self.quantum_efficiency).is_file(),
+              f"a .csv file in {spectra.SPECTRA_DIR} (columns wavelength_nm,qe)")
         check("full_well_e", self.full_well_e > 0, "a number > 0")
         check("read_noise_e", self.read_noise_e >= 0, "a number >= 0")
         check("dark_current_e_per_s", self.dark_current_e_per_s >= 0, "a number >= 0")
@@ -143,18 +144,24 @@ def load_sensor(spec: str | Path) -> SensorConfig:
     values = {f.name: convert[f.type](table[f.name], source=source, field=f"sensor.{f.name}")
               if f.type in convert else table[f.name] for f in fields(SensorConfig)}
     try:
-        return SensorConfig(**values)
+        sensor = SensorConfig(**values)
+        quantum_efficiency(sensor)  # a QE file that cannot be read is this field's error
     except InputError as exc:
-        raise ConfigError(f"{source}: {exc}") from None
+        field = "" if str(exc).startswith("sensor.") else "sensor.quantum_efficiency: "
+        raise ConfigError(f"{source}: {field}{exc}") from None
+    return sensor
 
 
+@lru_cache(maxsize=8)
 def quantum_efficiency(sensor: SensorConfig) -> np.ndarray:
-    """(L,) float64 QE on WAVELENGTH_GRID_NM, electrons per incident photon (linear between table rows)."""
+    """(L,) float64 QE on WAVELENGTH_GRID_NM, electrons per incident photon (linear between table rows);
+    read-only, read once per sensor."""
     table = spectra.load_table(sensor.quantum_efficiency, ("wavelength_nm", "qe"))
     qe = resample(table.wavelength_nm, table.column("qe"))
     if np.any(qe < 0) or np.any(qe > 1):
         raise ConfigError(f"{spectra.SPECTRA_DIR / sensor.quantum_efficiency}: qe: expected electrons per photon in "
                           f"[0, 1], got {qe.min()}..{qe.max()}")
+    qe.flags.writeable = False
     return qe
 
 

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
-from slio.validate import ConfigError
+from slio.validate import ConfigError, check_finite_fields
 
 SPECTRAL_ESTIMATORS = ("fibre", "film")
 EMITTER_MODELS = ("projector", "spots")
@@ -29,6 +29,7 @@ class RenderSettings:
     volumetric_max_depth: int | None = None
 
     def __post_init__(self) -> None:
+        check_finite_fields(self, "render")
         if isinstance(self.spp, bool) or not isinstance(self.spp, int) or self.spp < 1:
             raise ConfigError(f"render.spp: expected an integer >= 1, got {self.spp!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 2**31:
@@ -70,6 +71,7 @@ class CaptureSettings:
     frame_rate_hz: float = 30.0   # (paper) 30 fps, <= 33 ms exposure per frame
 
     def __post_init__(self) -> None:
+        check_finite_fields(self, "capture")
         if self.mode not in CAPTURE_MODES:
             raise ConfigError(f"capture.mode: expected one of {CAPTURE_MODES}, got {self.mode!r}")
         if not self.frame_rate_hz > 0:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
@@ -33,6 +34,13 @@ __all__ = ["FrameSpec", "frame_spec", "RECORD_VERSION", "SPEC_KEYS"]
 
 #: version of the record format (``spec.to_dict()`` + variant + versions) in frame.json
 RECORD_VERSION = 1
+#: Memory a frame needs, estimated before anything is allocated: the process's base (Mitsuba, LLVM,
+#: the meshes) plus, per pixel, the truth's rays and hits (~300 B) and ~40 B per channel (image,
+#: electrons, raw and processed DN, per-band labels). An 8-band 1024 x 768 frame with the sensor:
+#: ~0.75 GB by this estimate, 0.98 GB measured (peak RSS, benchmarks/dataset_throughput.py).
+MEMORY_BASE_BYTES = 0.25e9
+MEMORY_BYTES_PER_PIXEL = 300.0
+MEMORY_BYTES_PER_PIXEL_CHANNEL = 40.0
 #: the record's keys that hold the specification, in their order in frame.json
 SPEC_KEYS = ("scene", "camera", "filter_set", "projector", "render", "capture", "sensor", "exposure_s", "white_image")
 
@@ -104,6 +112,25 @@ class FrameSpec:
             raise ConfigError(f"{source}: exposure_s: expected a positive number of seconds or none, "
                               f"got {self.exposure_s!r}")
 
+    def memory_bytes(self) -> float:
+        """Estimated peak memory of rendering this frame, bytes (MEMORY_* above)."""
+        channels = len(filter_set_from_record(self.filter_set).names)
+        pixels = self.camera.width_px * self.camera.height_px
+        return MEMORY_BASE_BYTES + pixels * (MEMORY_BYTES_PER_PIXEL + channels * MEMORY_BYTES_PER_PIXEL_CHANNEL)
+
+    def check_memory(self) -> None:
+        """ConfigError before anything is allocated when the frame would not fit this machine's memory."""
+        try:
+            available = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+        except (ValueError, OSError, AttributeError):  # not a POSIX system: no check
+            return
+        need = self.memory_bytes()
+        if need > 0.8 * available:
+            raise ConfigError(f"camera: {self.camera.width_px} x {self.camera.height_px} px: this frame needs "
+                              f"~{need / 1e9:.3g} GB of memory, more than 80 % of this machine's "
+                              f"{available / 1e9:.3g} GB (1024 x 768 x 8 channels needs ~0.75 GB); render it "
+                              f"smaller or on a bigger machine")
+
     @property
     def digest(self) -> str:
         """16 hex digits of the sha256 of the canonical JSON of ``to_dict()``: equal digests, equal frames."""
@@ -145,6 +172,8 @@ def frame_spec(scene: str | Path | dict, *, camera: str = "ms8", sensor: str | N
         probe = load_probe(probe)
     if exposure_s is not None and not exposure_s > 0:
         raise ConfigError(f"exposure: expected a positive exposure time, got {exposure_s} s")
-    return FrameSpec(scene=table, camera=geometry, filter_set=filter_set.record, probe=probe,
+    spec = FrameSpec(scene=table, camera=geometry, filter_set=filter_set.record, probe=probe,
                      render=render or RenderSettings(), capture=capture or CaptureSettings(), sensor=sensor_model,
                      exposure_s=exposure_s, white_image=white_image)
+    spec.check_memory()
+    return spec

@@ -11,10 +11,10 @@ same store; ``render_frame(sweep, i)`` renders frame i alone, equal to the store
 """
 from slsim.dataset.read import Dataset, open_dataset
 from slsim.dataset.run import LOCAL_DASK, RunSummary, render_config, render_frame, render_task, run_sweep
-from slsim.dataset.store import (DATASET_FORMAT, DATASET_VERSION, DatasetError, array_digest, consolidate,
+from slsim.dataset.store import (DATASET_FORMAT, DATASET_VERSION, DatasetError, StoreError, array_digest, consolidate,
                                  frame_name, record_failure)
 from slsim.dataset.verify import VerifyReport, verify
 
 __all__ = ["Dataset", "open_dataset", "LOCAL_DASK", "RunSummary", "render_config", "render_frame", "render_task",
-           "run_sweep", "DATASET_FORMAT", "DATASET_VERSION", "DatasetError", "array_digest", "consolidate",
+           "run_sweep", "DATASET_FORMAT", "DATASET_VERSION", "DatasetError", "StoreError", "array_digest", "consolidate",
            "frame_name", "record_failure", "VerifyReport", "verify"]

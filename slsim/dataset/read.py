@@ -1,4 +1,12 @@
-"""Reading a store: ``open_dataset`` -> ``Dataset`` (indexing, iteration and batches of ``slio.frame.Frame``s)."""
+"""Reading a store: ``open_dataset`` -> ``Dataset`` (indexing, iteration and batches of ``slio.frame.Frame``s).
+
+Reads are verified by default: every array read is checked against the checksum its frame
+recorded when it was written, and a frame's arrays may use only the codecs this project writes
+(slsim.dataset.store.ALLOWED_CODECS), so a damaged or foreign store raises a StoreError naming the
+frame instead of returning wrong data (a chunk deleted by hand reads as zeros without this). The
+check costs a sha256 pass over the data read (measured in benchmarks/dataset_throughput.py);
+``open_dataset(store, verify=False)`` skips it.
+"""
 from __future__ import annotations
 
 from pathlib import Path
@@ -7,18 +15,21 @@ from typing import Iterator, Sequence
 import numpy as np
 
 from slio.frame import Frame
-from slsim.dataset.store import dataset_attributes, frame_name, read_attributes
+from slsim.dataset.store import (StoreError, array_digest, attributes_digest, check_codecs, dataset_attributes,
+                                 frame_name, read_attributes)
+
 
 class Dataset:
     """A dataset store opened for reading: ``len``, indexing and iteration give ``slsim.Frame``s.
 
     Position k is the k-th complete frame in sweep order (``indices[k]`` is its sweep index);
     ``frame.record["dataset"]`` holds the sweep name, the index and the frame's configuration.
-    Picklable (PyTorch DataLoader workers reopen the store).
+    Picklable (PyTorch DataLoader workers reopen the store). ``verify``: check each array read
+    against its checksum (module docstring).
     """
 
-    def __init__(self, store: str | Path):
-        self.store = Path(store)
+    def __init__(self, store: str | Path, *, verify: bool = True):
+        self.store, self.verify = Path(store), verify
         attrs = dataset_attributes(self.store)
         self.sweep: dict = attrs["sweep"]
         self.manifest: dict | None = attrs.get("manifest")
@@ -28,6 +39,7 @@ class Dataset:
         self.indices = np.array([i for i in range(total) if frame_name(i, total) in present], dtype=np.int64)
         self._names = [frame_name(int(i), total) for i in self.indices]
         self._root = None
+        self._codecs_checked: set[str] = set()
 
     def __getstate__(self) -> dict:
         return {**self.__dict__, "_root": None}
@@ -43,7 +55,19 @@ class Dataset:
             import zarr
 
             self._root = zarr.open_group(self.store, mode="r")
-        return self._root[f"frames/{self._names[position]}"]
+        name = self._names[position]
+        if name not in self._codecs_checked:
+            check_codecs(self.store / "frames" / name)
+            self._codecs_checked.add(name)
+        return self._root[f"frames/{name}"]
+
+    def _read_checked(self, group, attrs: dict, path: str) -> np.ndarray:
+        """One array of a frame, checked against its recorded checksum when ``verify``."""
+        values = _read(group, path)
+        if self.verify and array_digest(values) != attrs["checksums"].get(path):
+            raise StoreError(f"{self.store}: frame {attrs['name']}: array {path}: checksum mismatch (the store is "
+                             f"damaged; 'slsim dataset render SWEEP --out {self.store} --resume' renders it again)")
+        return values
 
     def _position(self, position: int) -> int:
         if not -len(self) <= position < len(self):
@@ -56,7 +80,10 @@ class Dataset:
     def __getitem__(self, position: int) -> Frame:
         group = self._group(self._position(position))
         attrs = group.attrs.asdict()
-        arrays = {path: _read(group, path) for path in attrs["checksums"] if path != "attributes"}
+        if self.verify and attributes_digest(attrs) != attrs["checksums"]["attributes"]:
+            raise StoreError(f"{self.store}: frame {attrs['name']}: attributes differ from their checksum (the store "
+                             f"is damaged; resume its sweep to render the frame again)")
+        arrays = {path: self._read_checked(group, attrs, path) for path in attrs["checksums"] if path != "attributes"}
         spots = {column: arrays.pop(f"spots/{column}") for column in attrs["spot_columns"]}
         record = {**attrs["record"], "dataset": {"sweep": self.sweep["name"], "index": attrs["index"],
                                                  "config": attrs["config"]}}
@@ -70,7 +97,8 @@ class Dataset:
     def read(self, position: int, keys: Sequence[str]) -> dict[str, np.ndarray]:
         """The arrays ``keys`` (store paths: "image", "label", "spots/u_px", ...) of one frame."""
         group = self._group(self._position(position))
-        return {key: _read(group, key) for key in keys}
+        attrs = group.attrs.asdict()
+        return {key: self._read_checked(group, attrs, key) for key in keys}
 
     def batches(self, batch_size: int, *, keys: Sequence[str] = ("image", "label"), shuffle: bool = False,
                 seed: int = 0, drop_last: bool = False) -> Iterator[dict[str, np.ndarray]]:
@@ -104,6 +132,7 @@ def _read(group, path: str) -> np.ndarray:
     return np.array(values.tolist(), dtype=str) if values.dtype.kind == "T" else values
 
 
-def open_dataset(store: str | Path) -> Dataset:
-    """Open a dataset store written by ``slsim dataset`` (see the module docstring for its layout)."""
-    return Dataset(store)
+def open_dataset(store: str | Path, *, verify: bool = True) -> Dataset:
+    """Open a dataset store written by ``slsim dataset render`` (layout: slsim.dataset.store); reads are
+    verified against the frames' checksums unless ``verify`` is False."""
+    return Dataset(store, verify=verify)

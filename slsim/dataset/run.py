@@ -19,15 +19,15 @@ import traceback
 import uuid
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Iterator
 
 from slio.frame import Frame
 from slio.progress import Progress
 from slio.validate import ConfigError
-from slsim.dataset.store import (DatasetError, attributes_digest, array_digest, check_store, consolidate,
-                                 frame_arrays, frame_name, prepare_store, record_failure, write_group)
+from slsim.dataset.store import (DatasetError, array_digest, attributes_digest, check_store, consolidate,
+                                 frame_arrays, frame_name, lock_store, prepare_store, record_failure, write_group)
 
 if TYPE_CHECKING:
     from slsim.sweep import Sweep
@@ -138,6 +138,7 @@ class RunSummary:
     rendered: int                    # frames this run finished (complete or failed)
     seconds: float
     interrupted: str | None = None   # why the run stopped early (resume it), else None
+    repaired: dict[str, str] = field(default_factory=dict)  # resumed: damaged frames rendered again -> problem
 
 
 def run_sweep(sweep: Sweep, store: str | Path, *, workers: int = 1, scheduler: str | None = None,
@@ -156,7 +157,6 @@ def run_sweep(sweep: Sweep, store: str | Path, *, workers: int = 1, scheduler: s
     store = Path(store)
     if workers < 1:
         raise ConfigError(f"--workers: expected an integer >= 1, got {workers}")
-    resuming = check_store(store, sweep, resume=resume, force=force)
     if threads_per_worker is None and scheduler in (None, LOCAL_DASK):
         threads_per_worker = max(1, (os.cpu_count() or 1) // workers)
     started = time.monotonic()
@@ -173,9 +173,12 @@ def run_sweep(sweep: Sweep, store: str | Path, *, workers: int = 1, scheduler: s
                      f"{counts['done'] / elapsed if elapsed > 0 else 0.0:.2f} frames/s{failed}")
 
     interrupted = None
-    with contextlib.ExitStack() as stack:  # a bad scheduler address fails before the store is touched
+    with contextlib.ExitStack() as stack:
+        stack.enter_context(lock_store(store))  # one driver at a time: a second one is refused here
+        resuming = check_store(store, sweep, resume=resume, force=force)
+        # a bad scheduler address fails before the store is changed
         client = None if scheduler is None else stack.enter_context(_dask_client(scheduler, workers))
-        todo = prepare_store(store, sweep, resuming=resuming)
+        todo, repaired = prepare_store(store, sweep, resuming=resuming)
         try:
             if todo and client is None:
                 _run_local(sweep, store, todo, workers, threads_per_worker, on_result)
@@ -188,7 +191,7 @@ def run_sweep(sweep: Sweep, store: str | Path, *, workers: int = 1, scheduler: s
     failed = {int(name): entry["error"] for name, entry in manifest["frames"].items() if entry["status"] == "failed"}
     return RunSummary(store=store, frames_total=sweep.frames, complete=manifest["complete"], failed=failed,
                       missing=tuple(manifest["missing"]), rendered=counts["done"],
-                      seconds=time.monotonic() - started, interrupted=interrupted)
+                      seconds=time.monotonic() - started, interrupted=interrupted, repaired=repaired)
 
 
 _pool_job: tuple | None = None  # (sweep, store, threads) of this pool worker process

@@ -41,18 +41,21 @@ store, and writing one frame's group atomically (under partial/, renamed into pl
 """
 from __future__ import annotations
 
+import contextlib
 import datetime
 import hashlib
 import json
 import os
 import shutil
+import socket
 import uuid
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING, Callable, Iterator
 
 import numpy as np
 
-from slio.atomic import write_file_atomic
+from slio.atomic import OutputError, write_file_atomic
+from slio.errors import InputError
 from slio.frame import OPTIONAL_ARRAYS, Frame
 from slio.validate import ConfigError
 
@@ -60,22 +63,24 @@ if TYPE_CHECKING:
     from slsim.sweep import Sweep
 
 DATASET_FORMAT = "slsim-dataset"
-
-
 DATASET_VERSION = 1
-
-
 FRAME_ARRAYS = ("image", "depth_mm", "normal", "label", *OPTIONAL_ARRAYS)
-
-
 GROUPS = ("frames", "failed", "partial")
-
-
 UNHASHED_ATTRIBUTES = ("checksums", "run")  # differ between runs of the same frame (or hold the hashes)
+#: the driver's lock file inside the store (one driver at a time; slsim.dataset.run takes it)
+LOCK_NAME = ".lock"
+#: codecs a store may use: what this project writes, and plain lossless ones (a store made elsewhere
+#: with, say, a pickle codec is refused when opened: reading it could run code)
+ALLOWED_CODECS = frozenset({"bytes", "vlen-utf8", "vlen-bytes", "blosc", "zstd", "gzip", "crc32c", "transpose"})
 
 
 class DatasetError(RuntimeError):
     """A run that could not finish (a worker process died, the scheduler went away): resume it."""
+
+
+class StoreError(InputError):
+    """A store that cannot be used as it is: held by another run, damaged, or not this project's format;
+    the message names the store, the frame and what to do."""
 
 
 def frame_name(index: int, frames: int) -> str:
@@ -189,7 +194,8 @@ def _package_version(name: str) -> str:
 def _create_store(store: Path, sweep: Sweep) -> None:
     import zarr
 
-    root = zarr.open_group(store, mode="w-", zarr_format=3, attributes={
+    # "a": the directory holds the run's lock already (prepare_store emptied it of everything else)
+    root = zarr.open_group(store, mode="a", zarr_format=3, attributes={
         "format": DATASET_FORMAT, "format_version": DATASET_VERSION, "sweep": sweep.to_dict(),
         "sweep_fingerprint": sweep.fingerprint, "sweep_source": sweep.source, "versions": store_versions(),
         "created_utc": _utc_now(), "manifest": None})
@@ -213,10 +219,14 @@ def dataset_attributes(store: Path) -> dict:
 
 
 def check_store(store: Path, sweep: Sweep, *, resume: bool, force: bool) -> bool:
-    """Refuse a store the run must not touch (ConfigError); True when the run resumes it."""
+    """Refuse a store the run must not touch (ConfigError); True when the run resumes it. Called with
+    the store's lock held (``lock_store``)."""
     if resume and force:
         raise ConfigError("--resume and --force: choose one (resume keeps the complete frames, force deletes them)")
-    if not store.exists():
+    contents = [p for p in store.iterdir() if p.name != LOCK_NAME] if store.is_dir() else []
+    if store.exists() and not store.is_dir():
+        raise ConfigError(f"{store}: is a file, not a dataset store")
+    if not contents:  # new (the run's own lock may be there already)
         return False
     if resume:
         attrs = dataset_attributes(store)
@@ -226,23 +236,149 @@ def check_store(store: Path, sweep: Sweep, *, resume: bool, force: bool) -> bool
         return True
     if not force:
         raise ConfigError(f"{store}: already exists (use --resume to finish it, or --force to replace it)")
-    if any(store.iterdir()):
-        dataset_attributes(store)  # never delete a directory that is not a dataset
+    dataset_attributes(store)  # never delete a directory that is not a dataset
     return False
 
 
-def prepare_store(store: Path, sweep: Sweep, *, resuming: bool) -> list[int]:
-    """Reopen (removing partial writes) or create (replacing) the store; return the frames to render."""
-    if resuming:
-        for leftover in (store / "partial").iterdir():
-            if leftover.is_dir():  # an interrupted write
-                shutil.rmtree(leftover, ignore_errors=True)
-        return [i for i in range(sweep.frames) if not (store / "frames" / frame_name(i, sweep.frames)).is_dir()]
-    if store.exists():
-        shutil.rmtree(store)
-    store.parent.mkdir(parents=True, exist_ok=True)
-    _create_store(store, sweep)
-    return list(range(sweep.frames))
+@contextlib.contextmanager
+def lock_store(store: Path) -> Iterator[None]:
+    """Hold the store's lock (``STORE/.lock``: pid, host, start time) for a run; a second driver is
+    refused with the holder's pid and host. A lock left by a process of this host that no longer runs
+    is taken over. The store directory is created if it does not exist."""
+    lock = store / LOCK_NAME
+    me = {"pid": os.getpid(), "host": socket.gethostname(), "started_utc": _utc_now()}
+    created = not store.exists()
+    try:
+        store.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(f"{store}: cannot create the store ({exc.strerror or exc})") from None
+    for attempt in range(2):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            break
+        except FileExistsError:
+            holder = _read_lock(lock)
+            if attempt == 0 and holder.get("host") == me["host"] and not _process_alive(holder.get("pid")):
+                lock.unlink(missing_ok=True)  # stale: its process is gone
+                continue
+            raise StoreError(f"{store}: in use by another run (pid {holder.get('pid')} on {holder.get('host')}, since "
+                             f"{holder.get('started_utc')}); wait for it to finish, or remove {lock} if that run "
+                             f"is gone") from None
+        except OSError as exc:
+            raise OutputError(f"{store}: cannot write the lock {lock} ({exc.strerror or exc})") from None
+    with os.fdopen(fd, "w") as f:
+        json.dump(me, f)
+    try:
+        yield
+    finally:
+        if _read_lock(lock).get("pid") == me["pid"]:
+            lock.unlink(missing_ok=True)
+        if created and not any(store.iterdir()):  # a run that stopped before it wrote anything
+            store.rmdir()
+
+
+def _read_lock(lock: Path) -> dict:
+    try:
+        holder = json.loads(lock.read_text())
+    except (OSError, ValueError):
+        return {}
+    return holder if isinstance(holder, dict) else {}
+
+
+def _process_alive(pid) -> bool:
+    if not isinstance(pid, int) or pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def check_codecs(store: Path) -> None:
+    """StoreError naming the array when any array of the store uses a codec outside ALLOWED_CODECS or a
+    storage transformer (reading those could run code or misread data)."""
+    for meta_path in store.rglob("zarr.json"):
+        try:
+            meta = json.loads(meta_path.read_text())
+        except (OSError, ValueError) as exc:
+            raise StoreError(f"{meta_path}: unreadable metadata ({exc})") from None
+        if not isinstance(meta, dict) or meta.get("node_type") != "array":
+            continue
+        codecs = [c.get("name") if isinstance(c, dict) else c for c in meta.get("codecs", [])]
+        unknown = [c for c in codecs if c not in ALLOWED_CODECS]
+        if unknown or meta.get("storage_transformers"):
+            what = f"codec {unknown[0]!r}" if unknown else "a storage transformer"
+            raise StoreError(f"{meta_path.parent}: uses {what}: expected only the codecs {sorted(ALLOWED_CODECS)} "
+                             f"(a store from elsewhere is refused rather than read)")
+
+
+def check_frame(root, store: Path, name: str, entry: dict | None) -> str | None:
+    """What is wrong with a stored frame (an array or the attributes differ from their checksum, an array
+    without one, a frame checksum that differs from the manifest's), or None."""
+    try:
+        group = root[f"frames/{name}"]
+        attrs = group.attrs.asdict()
+        expected = dict(attrs["checksums"])
+        if attributes_digest(attrs) != expected.pop("attributes"):
+            return "attributes differ from their checksum"
+        for path, digest in expected.items():
+            if array_digest(group[path][...]) != digest:
+                return f"array {path}: checksum mismatch"
+        stored = set(group.array_keys()) | {f"spots/{n}" for n in group["spots"].array_keys()}
+        if stored != set(expected):
+            return f"arrays without a checksum: {sorted(stored - set(expected))}"
+    except Exception as exc:  # unreadable chunk or metadata
+        return f"unreadable ({type(exc).__name__}: {exc})"
+    if entry is not None and entry.get("sha256") != frame_digest(attrs["checksums"]):
+        return "frame checksum differs from the manifest"
+    return None
+
+
+def prepare_store(store: Path, sweep: Sweep, *, resuming: bool,
+                  progress: Callable[[float, str], None] | None = None) -> tuple[list[int], dict[str, str]]:
+    """Reopen or create (replacing) the store, under the run's lock; return (the frames to render,
+    {frame name: problem} of the complete frames found damaged).
+
+    Resuming removes partial writes, checks every complete frame against its checksums (its arrays
+    are read back) and removes the damaged ones, which are then rendered again with the missing and
+    failed ones. Replacing removes everything but the lock."""
+    try:
+        if resuming:
+            check_codecs(store)
+            for leftover in (store / "partial").iterdir():
+                if leftover.is_dir():  # an interrupted write
+                    shutil.rmtree(leftover, ignore_errors=True)
+            damaged = _remove_damaged_frames(store, sweep, progress)
+            return [i for i in range(sweep.frames) if not (store / "frames" / frame_name(i, sweep.frames)).is_dir()], \
+                damaged
+        for entry in store.iterdir():
+            if entry.name != LOCK_NAME:
+                shutil.rmtree(entry) if entry.is_dir() and not entry.is_symlink() else entry.unlink()
+        _create_store(store, sweep)
+    except OSError as exc:
+        raise OutputError(f"{store}: cannot write the store ({exc.strerror or exc})") from None
+    return list(range(sweep.frames)), {}
+
+
+def _remove_damaged_frames(store: Path, sweep: Sweep, progress) -> dict[str, str]:
+    import zarr
+
+    root = zarr.open_group(store, mode="r")
+    manifest = (read_attributes(store).get("manifest") or {}).get("frames", {})
+    names = [frame_name(i, sweep.frames) for i in range(sweep.frames)]
+    complete = [n for n in names if (store / "frames" / n).is_dir()]
+    damaged = {}
+    for k, name in enumerate(complete):
+        problem = check_frame(root, store, name, manifest.get(name))
+        if problem:
+            damaged[name] = problem
+            shutil.rmtree(store / "frames" / name)
+        if progress is not None:
+            progress((k + 1) / len(complete), f"checked {k + 1}/{len(complete)} complete frames")
+    return damaged
 
 
 def consolidate(store: str | Path) -> dict:

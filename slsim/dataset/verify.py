@@ -4,8 +4,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from slsim.dataset.store import (array_digest, attributes_digest, dataset_attributes, frame_digest, frame_name,
-                                 read_attributes)
+from slsim.dataset.store import check_codecs, check_frame, dataset_attributes, frame_name, read_attributes
 
 @dataclass(frozen=True)
 class VerifyReport:
@@ -31,6 +30,7 @@ def verify(store: str | Path) -> VerifyReport:
 
     store = Path(store)
     attrs = dataset_attributes(store)
+    check_codecs(store)
     frames_total = attrs["sweep"]["frames"]
     manifest = (attrs.get("manifest") or {}).get("frames", {})
     root = zarr.open_group(store, mode="r")
@@ -39,7 +39,7 @@ def verify(store: str | Path) -> VerifyReport:
     for index in range(frames_total):
         name = frame_name(index, frames_total)
         if (store / "frames" / name).is_dir():
-            problem = _check_frame(root, store, name, manifest.get(name))
+            problem = check_frame(root, store, name, manifest.get(name))
             if problem:
                 mismatched[name] = problem
             else:
@@ -53,24 +53,3 @@ def verify(store: str | Path) -> VerifyReport:
     leftovers = tuple(sorted(p.name for p in (store / "partial").iterdir() if p.name != "zarr.json"))
     return VerifyReport(frames_total=frames_total, complete=complete, failed=failed, missing=tuple(missing),
                         mismatched=mismatched, leftovers=leftovers)
-
-
-def _check_frame(root, store: Path, name: str, entry: dict | None) -> str | None:
-    """What is wrong with a stored frame, or None."""
-    try:
-        group = root[f"frames/{name}"]
-        attrs = group.attrs.asdict()
-        expected = dict(attrs["checksums"])
-        if attributes_digest(attrs) != expected.pop("attributes"):
-            return "attributes differ from their checksum"
-        for path, digest in expected.items():
-            if array_digest(group[path][...]) != digest:
-                return f"array {path}: checksum mismatch"
-        stored = set(group.array_keys()) | {f"spots/{n}" for n in group["spots"].array_keys()}
-        if stored != set(expected):
-            return f"arrays without a checksum: {sorted(stored - set(expected))}"
-    except Exception as exc:  # unreadable chunk or metadata
-        return f"unreadable ({type(exc).__name__}: {exc})"
-    if entry is not None and entry.get("sha256") != frame_digest(attrs["checksums"]):
-        return "frame checksum differs from the manifest"
-    return None

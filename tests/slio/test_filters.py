@@ -105,7 +105,8 @@ def test_modelled_file_without_how_is_rejected(tmp_path):
 @pytest.mark.parametrize(
     "fields, message",
     [
-        ({**GOOD_BAND, "fwhm_nm": "-5"}, r"band\[0\]\.fwhm_nm: expected a positive number, got -5"),
+        ({**GOOD_BAND, "fwhm_nm": "-5"}, r"band\[0\]\.fwhm_nm: expected a width of 1-400 nm, got -5"),
+        ({**GOOD_BAND, "fwhm_nm": "1e-9"}, r"band\[0\]\.fwhm_nm: expected a width of 1-400 nm, got 1e-09"),
         ({**GOOD_BAND, "shape": '"gausian"'}, r"band\[0\]\.shape: expected one of"),
         ({**GOOD_BAND, "peak": "1.5"}, r"band\[0\]\.peak: expected a number in \(0, 1\]"),
     ],

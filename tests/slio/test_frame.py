@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from slio.atomic import OutputError
 from slio.frame import Frame, load_frame, save_frame
 
 
@@ -31,13 +32,14 @@ def test_failed_write_leaves_nothing_and_keeps_the_old_frame(tmp_path):
     def broken(path):
         raise OSError("disk full")
 
-    with pytest.raises(OSError, match="disk full"):
+    # a file-system error is the user's to fix (a full disk): an OutputError naming the output
+    with pytest.raises(OutputError, match=r"f: cannot write \(disk full\); nothing was written"):
         save_frame(_frame(), tmp_path / "f", extra_files={"preview.png": broken})
     assert list(tmp_path.iterdir()) == []
     save_frame(_frame(), tmp_path / "f")
     with pytest.raises(FileExistsError):
         save_frame(_frame(), tmp_path / "f")
-    with pytest.raises(OSError):
+    with pytest.raises(OutputError):
         save_frame(_frame(), tmp_path / "f", overwrite=True, extra_files={"preview.png": broken})
     assert sorted(p.name for p in tmp_path.iterdir()) == ["f"]  # the old frame survives intact
     load_frame(tmp_path / "f")

@@ -14,6 +14,7 @@ import psutil
 import pytest
 
 import slsim
+import slsim.dataset
 from slsim import cli
 from slsim.dataset import frame_name, render_frame
 from slsim.sweep import frame_config, load_sweep
@@ -322,3 +323,106 @@ def test_bad_sweep_input_gives_one_clear_error_line(case, sweep_file, tmp_path, 
     for word in expected:
         assert word in lines[0], (word, lines[0])
     assert not store.exists()
+
+
+def test_a_second_driver_on_one_store_is_refused_and_the_first_completes(reference, sweep_file, tmp_path):
+    """Two drivers on one store: the second (a fresh run, a --resume, a --force) is refused naming the
+    holder's pid and host, and the first's store verifies."""
+    store = tmp_path / "store"
+    first = subprocess.Popen([sys.executable, "-m", "slsim.cli", "dataset", "render", sweep_file, "--out", store,
+                              "--workers", "1"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not (store / ".lock").is_file() and time.monotonic() < deadline and first.poll() is None:
+        time.sleep(0.01)
+    assert (store / ".lock").is_file(), "the first run never took the lock"
+    for extra in ([], ["--resume"], ["--force"]):
+        second = _slsim("dataset", "render", sweep_file, "--out", store, *extra)
+        lines = [line for line in second.stderr.splitlines() if line.strip()]
+        assert second.returncode == 2 and len(lines) == 1, second.stderr
+        assert "in use by another run" in lines[0] and f"pid {first.pid}" in lines[0], lines[0]
+    out, err = first.communicate(timeout=300)
+    assert first.returncode == 0, err
+    assert not (store / ".lock").exists()
+    assert _slsim("dataset", "verify", store).returncode == 0
+    assert _digests(store) == _digests(reference)
+
+
+def test_a_stale_lock_of_a_dead_process_is_taken_over(reference, sweep_file, tmp_path):
+    import socket
+
+    store = tmp_path / "store"
+    shutil.copytree(reference, store)
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    (store / ".lock").write_text(json.dumps({"pid": int(dead.stdout), "host": socket.gethostname(),
+                                             "started_utc": "2026-01-01T00:00:00+00:00"}))
+    run = _slsim("dataset", "render", sweep_file, "--out", store, "--resume")
+    assert run.returncode == 0 and "this run: 0 frames" in run.stdout, run.stderr
+
+
+def test_a_damaged_chunk_is_named_by_the_reader_repaired_by_resume_and_then_verifies(reference, sweep_file, tmp_path):
+    store = tmp_path / "store"
+    shutil.copytree(reference, store)
+    name = frame_name(3, N_FRAMES)
+    next((store / "frames" / name / "label").rglob("c/*/*")).unlink()  # a chunk deleted: it reads as zeros
+    ds = slsim.open_dataset(store)
+    position = int(np.flatnonzero(ds.indices == 3)[0])
+    with pytest.raises(slsim.dataset.StoreError, match=rf"frame {name}: array label: checksum mismatch.*--resume"):
+        ds[position]
+    with pytest.raises(slsim.dataset.StoreError, match=rf"frame {name}"):
+        ds.read(position, ["label"])
+    assert slsim.open_dataset(store, verify=False)[position].label.max() == 0  # what an unverified read returns
+    run = _slsim("dataset", "render", sweep_file, "--out", store, "--resume")
+    assert run.returncode == 0, run.stderr
+    assert "this run: 1 frames" in run.stdout and f"frame {name} was damaged" in run.stderr
+    assert _slsim("dataset", "verify", store).returncode == 0
+    assert _digests(store) == _digests(reference)
+    np.testing.assert_array_equal(slsim.open_dataset(store)[position].label, slsim.open_dataset(reference)[position].label)
+
+
+def test_a_store_with_a_foreign_codec_is_refused_when_opened(reference, tmp_path):
+    store = tmp_path / "store"
+    shutil.copytree(reference, store)
+    meta_path = store / "frames" / frame_name(2, N_FRAMES) / "image" / "zarr.json"
+    meta = json.loads(meta_path.read_text())
+    meta["codecs"].append({"name": "pickle", "configuration": {}})
+    meta_path.write_text(json.dumps(meta))
+    ds = slsim.open_dataset(store)
+    with pytest.raises(slsim.dataset.StoreError, match=r"image: uses codec 'pickle'"):
+        ds[int(np.flatnonzero(ds.indices == 2)[0])]
+    run = _slsim("dataset", "verify", store)
+    assert run.returncode == 2 and "codec 'pickle'" in run.stderr
+
+
+def test_a_full_disk_while_a_frame_is_written_leaves_no_partial_frame_and_records_the_failure(sweep_file, tmp_path,
+                                                                                            monkeypatch):
+    """ENOSPC in the middle of a frame's write (fault injected into the array writes): the frame is
+    recorded as failed, nothing of it stays under frames/ or partial/, and the others complete."""
+    import errno
+
+    import zarr
+
+    from slsim.dataset import render_task
+
+    sweep = load_sweep(sweep_file)
+    store = tmp_path / "store"
+    monkeypatch.chdir(tmp_path)
+    from slsim.dataset.store import lock_store, prepare_store
+
+    with lock_store(store):
+        prepare_store(store, sweep, resuming=False)
+    real = zarr.Group.create_array
+    calls = {"n": 0}
+
+    def full_disk(self, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 3:  # the third array of the first frame
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(zarr.Group, "create_array", full_disk)
+    results = [render_task(sweep, str(store), index) for index in (0, 1)]
+    assert results[0]["status"] == "failed" and "No space left on device" in results[0]["error"]
+    assert results[1]["status"] == "complete"
+    assert not (store / "frames" / frame_name(0, N_FRAMES)).exists()
+    assert (store / "failed" / frame_name(0, N_FRAMES)).is_dir()
+    assert not [p for p in (store / "partial").iterdir() if p.is_dir()]
