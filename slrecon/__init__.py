@@ -7,8 +7,9 @@ Stages (one module each; numpy in, numpy out, inputs never modified):
 
 ``preprocess``  specular highlight removal, the paper's 7x7 Gaussian, colour vectors, spectral angle (eq. 1)
 ``wavelength``  ``WavelengthLUT``: colour vector -> wavelength and its uncertainty (Fig. 3)
-``segment``     spot segmentation: H-maxima foreground mask, then ``SEGMENT_METHODS``:
-                "ncut" (the paper's normalized cut, eq. 2-3), "ncut_components", "watershed" (fast)
+``segment``     spot segmentation (a package: ``foreground``, ``spectral``, ``ncut``, ``methods``, ``result``):
+                H-maxima foreground mask, then ``SEGMENT_METHODS``: "ncut" (the paper's normalized cut,
+                eq. 2-3), "ncut_components", "watershed" (fast)
 ``synthetic``   spot images with known truth, for tests and benchmarks
 ``geometry``    ``Calibration``: projection (cv2.projectPoints), fibre rays, epipolar distances, triangulation
 ``filters``     ``FilterSet``: filter sets from CSV curves / TOML bands / "rgb" / "ms8" (no slsim import)

@@ -6,12 +6,14 @@ import warnings
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 from scipy import ndimage as ndi
 from skimage.morphology import h_maxima
 
-from slrecon import segment as S
 from slrecon.preprocess import colour_vectors
-from slrecon.segment import SEGMENT_METHODS, Segmentation, SegmentationWarning, segment
+from slrecon.segment import (SEGMENT_METHODS, Segmentation, SegmentationWarning, find_foreground, foreground,
+                             kmeans_rows, laplacian_eigenvectors, ncut, segment, segment_ncut_components,
+                             segment_watershed, similarity_graph, spectral)
 from slrecon.synthetic import narrowband_colours, render_spots, synthetic_frame
 
 METHODS = list(SEGMENT_METHODS)
@@ -52,7 +54,7 @@ def _match(found: np.ndarray, truth: np.ndarray, radius: float = 2.0) -> tuple[n
     return np.where(dist < radius, j, -1), dist
 
 
-# --- the foreground stage ---------------------------------------------------------------------------------
+# --- the foreground stage (segment.foreground) ------------------------------------------------------------
 
 def test_h_maxima_equals_skimage():
     """The compiled reconstruction gives exactly skimage.morphology.h_maxima of the floor-clamped image."""
@@ -62,7 +64,7 @@ def test_h_maxima_equals_skimage():
         s = s - s.min()
         h = float(rng.uniform(0.01, 0.3) * np.ptp(s))
         floor = float(np.percentile(s, rng.uniform(0, 60)))
-        ours = S._h_maxima(s, h, floor)
+        ours = foreground.h_maxima(s, h, floor)
         ref = h_maxima(np.maximum(s, floor), h).astype(bool)
         np.testing.assert_array_equal(ours, ref)
 
@@ -72,7 +74,7 @@ def test_mask_is_a_fraction_of_each_spots_own_height():
     colours = _unit(narrowband_colours([450.0, 650.0]))
     centres = np.array([[20.0, 20.0], [50.0, 20.0]])
     image = render_spots((40, 70), centres, colours, radius_px=8.0, amplitude=[1.0, 0.02])
-    fg = S.find_foreground(image, mask_fraction=0.2)
+    fg = find_foreground(image, mask_fraction=0.2)
     assert fg.n_maxima == 2
     areas = np.bincount(fg.basins.ravel(), minlength=3)[1:]
     # biweight (1 - rho^2)^2 >= 0.2 inside rho < 0.74, area ~ pi (0.74 x 8)^2 ~ 110 px, smoothed a little
@@ -80,7 +82,7 @@ def test_mask_is_a_fraction_of_each_spots_own_height():
     assert 80 < areas.min() and areas.max() < 160
 
 
-# --- the normalized cut: graph and eigenvectors against dense references --------------------------------
+# --- the normalized cut (segment.spectral): graph, eigenvectors, k-means against references -------------
 
 def _tiny_case(third_spot: bool = False):
     """Colour vectors and mask of a half-size grid: two touching spots of different colours (and a
@@ -112,7 +114,7 @@ def _dense_w(colours, mask, r=3.0, eps1=0.2, eps2=5.0):
 @pytest.mark.parametrize("params", [{}, {"r": 2.5, "eps1": 0.5, "eps2": 2.0}])
 def test_similarity_graph_equals_eq2(params):
     colours, mask, _ = _tiny_case()
-    W, nodes = S.similarity_graph(colours, mask, **params)
+    W, nodes = similarity_graph(colours, mask, **params)
     assert 50 <= W.shape[0] <= 100
     np.testing.assert_array_equal(nodes, np.flatnonzero(mask))  # raster order
     # arccos vs the atan2 form near theta = 0 differ by ~1e-8 rad, i.e. ~1e-15 in w
@@ -131,13 +133,13 @@ def _dense_projector(W: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
 @pytest.mark.parametrize("third_spot", [False, True], ids=["one component", "two components"])
 @pytest.mark.parametrize("dense_max", [600, 8], ids=["dense blocks", "subspace iteration"])
 def test_eigenvectors_equal_dense_eigh(third_spot, dense_max, monkeypatch):
-    monkeypatch.setattr(S, "_EIGH_DENSE_MAX", dense_max)  # 8 (and no K rule): every block goes through
-    monkeypatch.setattr(S, "_EIGH_DENSE_K_RATIO", 0 if dense_max == 8 else 16)  # _subspace_eigh
+    monkeypatch.setattr(spectral, "EIGH_DENSE_MAX", dense_max)  # 8 (and no K rule): every block goes through
+    monkeypatch.setattr(spectral, "EIGH_DENSE_K_RATIO", 0 if dense_max == 8 else 16)  # subspace_eigh
     colours, mask, k = _tiny_case(third_spot)
-    W, _ = S.similarity_graph(colours, mask)
+    W, _ = similarity_graph(colours, mask)
     with warnings.catch_warnings():
         warnings.simplefilter("error", SegmentationWarning)  # the subspace iteration must converge
-        vals, vecs = S.laplacian_eigenvectors(W, k)
+        vals, vecs = laplacian_eigenvectors(W, k)
     ref_vals, ref_proj = _dense_projector(W.toarray(), k)
     np.testing.assert_allclose(vals, ref_vals, atol=1e-10)
     np.testing.assert_allclose(vecs.T @ vecs, np.eye(k), atol=1e-10)  # orthonormal columns
@@ -152,14 +154,14 @@ def test_eigenvectors_of_separate_spots_are_the_closed_form_null_space():
                          radius_px=4.0)
     s = image.sum(axis=2)
     colours, mask = colour_vectors(image.astype(np.float64)), s > 0.15 * s.max()
-    W, _ = S.similarity_graph(colours, mask)
-    vals, vecs = S.laplacian_eigenvectors(W, 2)
+    W, _ = similarity_graph(colours, mask)
+    vals, vecs = laplacian_eigenvectors(W, 2)
     ref_vals, ref_proj = _dense_projector(W.toarray(), 2)
     np.testing.assert_allclose(vals, ref_vals, atol=1e-12)
     np.testing.assert_allclose(vecs @ vecs.T, ref_proj, atol=1e-9)
 
 
-def _grid_laplacian(rows: int, cols: int) -> "S.sp.csr_matrix":
+def _grid_laplacian(rows: int, cols: int) -> "sp.csr_matrix":
     """Normalised Laplacian of a 4-connected rows x cols grid with smoothly varying weights: its
     small eigenvalues are spread (no near-zero cluster), so the subspace iteration shifts."""
     rng = np.random.default_rng(3)
@@ -167,33 +169,34 @@ def _grid_laplacian(rows: int, cols: int) -> "S.sp.csr_matrix":
     src = np.concatenate([idx[:, :-1].ravel(), idx[:-1, :].ravel()])
     dst = np.concatenate([idx[:, 1:].ravel(), idx[1:, :].ravel()])
     w = rng.uniform(0.5, 1.5, src.size)
-    W = S.sp.csr_matrix((np.concatenate([w, w]), (np.concatenate([src, dst]), np.concatenate([dst, src]))),
+    W = sp.csr_matrix((np.concatenate([w, w]), (np.concatenate([src, dst]), np.concatenate([dst, src]))),
                         shape=(rows * cols,) * 2)
-    return S._normalised_laplacian(W)
+    return spectral.normalised_laplacian(W)
 
 
 def test_count_below_is_the_inertia():
     L = _grid_laplacian(12, 15)
     vals = np.linalg.eigvalsh(L.toarray())
     for tau in (0.5 * (vals[0] + vals[1]), 0.01, 0.1, 0.5 * (vals[40] + vals[41]), 0.7):
-        assert S._count_below(L, tau) == int((vals < tau).sum())
+        assert spectral.count_below(L, tau) == int((vals < tau).sum())
 
 
-@pytest.mark.parametrize("settled", [S._SHIFT_SETTLED, np.inf], ids=["shift when settled", "shift asked too early"])
+@pytest.mark.parametrize("settled", [spectral.SHIFT_SETTLED, np.inf],
+                         ids=["shift when settled", "shift asked too early"])
 def test_shifted_subspace_iteration_finds_the_smallest_eigenpairs(settled, monkeypatch):
     """The shift moves to theta_k / 2 once theta_k settles. Asked after the first step (np.inf),
     theta_k is still far above lambda_{m+1} and a shift there would converge to the eigenvalues
     nearest it: the inertia count must refuse it (more than m eigenvalues below 1.5 theta_k)."""
-    monkeypatch.setattr(S, "_SHIFT_SETTLED", settled)
+    monkeypatch.setattr(spectral, "SHIFT_SETTLED", settled)
     L = _grid_laplacian(30, 30)
     k, m = 30, 48  # (measured: 43 eigenvalues below 1.5 theta_k when settled, 52 after the first step)
     counts = []
-    count_below = S._count_below
-    monkeypatch.setattr(S, "_count_below", lambda *a: counts.append(count_below(*a)) or counts[-1])
+    count_below = spectral.count_below
+    monkeypatch.setattr(spectral, "count_below", lambda *a: counts.append(count_below(*a)) or counts[-1])
     start = np.random.default_rng(0).standard_normal((L.shape[0], m))
     with warnings.catch_warnings():
         warnings.simplefilter("error", SegmentationWarning)  # must converge
-        vals, vecs = S._subspace_eigh(L, k, start)
+        vals, vecs = spectral.subspace_eigh(L, k, start)
     ref_vals, ref_vecs = np.linalg.eigh(L.toarray())
     assert ref_vals[k] - ref_vals[k - 1] > 1e-4  # a gap: the subspace is well defined
     np.testing.assert_allclose(vals, ref_vals[:k], atol=1e-12)  # residual 1e-8: eigenvalues to ~1e-16
@@ -205,7 +208,7 @@ def test_shifted_subspace_iteration_finds_the_smallest_eigenpairs(settled, monke
 def test_shift_that_cannot_be_factorised_is_not_taken(monkeypatch):
     """SuperLU refuses an exactly singular L - sigma I (the shift an eigenvalue to rounding): the
     iteration must keep its unshifted factor and still converge, not fail."""
-    factor = S._factor
+    factor = spectral.factor_shifted
     positive = []  # the shifts asked for: first the inertia count's (1.5 theta_k), then the move's
 
     def refusing(L, sigma):
@@ -215,12 +218,12 @@ def test_shift_that_cannot_be_factorised_is_not_taken(monkeypatch):
                 raise RuntimeError("Factor is exactly singular")
         return factor(L, sigma)
 
-    monkeypatch.setattr(S, "_factor", refusing)
+    monkeypatch.setattr(spectral, "factor_shifted", refusing)
     L = _grid_laplacian(30, 30)
     start = np.random.default_rng(0).standard_normal((L.shape[0], 48))
     with warnings.catch_warnings():
         warnings.simplefilter("error", SegmentationWarning)
-        vals, _ = S._subspace_eigh(L, 30, start)
+        vals, _ = spectral.subspace_eigh(L, 30, start)
     assert len(positive) == 2  # the count passed and the move was refused
     np.testing.assert_allclose(vals, np.linalg.eigvalsh(L.toarray())[:30], atol=1e-12)
 
@@ -229,15 +232,15 @@ def test_block_asked_for_more_eigenpairs_when_the_count_says_so(monkeypatch):
     """Two components: a long grid strip (many small eigenvalues) with one seed and a small
     well-connected block with many seeds. The strip is first asked for 2 pairs; its eigenvalues
     below the k-th are counted (inertia) and it is solved again: the result is the dense answer."""
-    monkeypatch.setattr(S, "_EIGH_DENSE_MAX", 8)
+    monkeypatch.setattr(spectral, "EIGH_DENSE_MAX", 8)
     strip = _grid_laplacian(4, 60)
-    W_strip = S.sp.identity(strip.shape[0]) - strip  # D^-1/2 W D^-1/2 of the strip, as a similarity
+    W_strip = sp.identity(strip.shape[0]) - strip  # D^-1/2 W D^-1/2 of the strip, as a similarity
     block = np.ones((12, 12)) - np.eye(12)
-    W = S.sp.block_diag([W_strip, S.sp.csr_matrix(block)]).tocsr()
+    W = sp.block_diag([W_strip, sp.csr_matrix(block)]).tocsr()
     W.data = np.abs(W.data)
     k = 14
     seeds = np.concatenate([[0], strip.shape[0] + np.arange(12)])
-    vals, vecs = S.laplacian_eigenvectors(W, k, seeds=seeds)
+    vals, vecs = laplacian_eigenvectors(W, k, seeds=seeds)
     ref_vals, ref_proj = _dense_projector(W.toarray(), k)
     np.testing.assert_allclose(vals, ref_vals, atol=1e-10)
     np.testing.assert_allclose(vecs @ vecs.T, ref_proj, atol=1e-7)
@@ -279,7 +282,7 @@ def test_kmeans_rows_equals_lloyds_iterations():
             A[rng.random((n, d)) < 0.8] = 0.0  # mostly zeros: the sparse path
         A /= np.maximum(np.linalg.norm(A, axis=1, keepdims=True), 1e-300)
         seeds = A[rng.choice(n, min(k, n), replace=False)]
-        assert np.array_equal(S.kmeans_rows(A, seeds), _lloyd(A, seeds))
+        assert np.array_equal(kmeans_rows(A, seeds), _lloyd(A, seeds))
 
 
 def test_kmeans_rows_keeps_tied_rows_between_coincident_centres():
@@ -294,12 +297,12 @@ def test_kmeans_rows_keeps_tied_rows_between_coincident_centres():
     other = _unit(other - np.outer(other @ v, v))  # orthogonal to v: never in the tied rows' clusters
     A = np.vstack([tied, other])
     seeds = np.vstack([v, v * (1.0 + 2.2e-16), other[:3]])
-    assign = S.kmeans_rows(A, seeds)
+    assign = kmeans_rows(A, seeds)
     first = np.argmin(np.einsum("ij,ij->i", A, A)[:, None] - 2.0 * (A @ seeds.T)
                       + np.einsum("ij,ij->i", seeds, seeds)[None, :], axis=1)
     assert set(assign[:40]) <= {0, 1} and np.array_equal(assign[:40], first[:40])
     assert np.array_equal(assign, _lloyd(A, seeds))
-    assert np.array_equal(assign, S.kmeans_rows(A, seeds, max_iter=1000))
+    assert np.array_equal(assign, kmeans_rows(A, seeds, max_iter=1000))
 
 
 def test_kmeans_rows_separates_clear_clusters():
@@ -307,7 +310,7 @@ def test_kmeans_rows_separates_clear_clusters():
     centres = np.eye(3)
     truth = rng.integers(0, 3, 300)
     A = centres[truth] + rng.normal(0, 0.05, (300, 3))
-    assign = S.kmeans_rows(A, centres + 0.2)
+    assign = kmeans_rows(A, centres + 0.2)
     np.testing.assert_array_equal(assign, truth)
 
 
@@ -335,7 +338,7 @@ def test_two_touching_spots_of_different_colours_are_separated(method, distance)
         assert np.all(seg.labels[dominant] == j[i] + 1)
 
 
-# --- the three methods on a probe-like frame -------------------------------------------------------------
+# --- the three methods (segment.methods) on a probe-like frame -------------------------------------------
 
 @pytest.fixture(scope="module")
 def frames():
@@ -495,7 +498,7 @@ def test_ncut_components_gives_each_component_its_maxima():
     centres = np.array([[12.0, 14.0], [21.0, 14.0], [30.0, 14.0], [60.0, 14.0]])
     colours = _unit(narrowband_colours([500.0, 505.0, 640.0, 560.0]))
     image = render_spots((28, 76), centres, colours, radius_px=6.0)
-    seg = S.segment_ncut_components(image)
+    seg = segment_ncut_components(image)
     assert seg.n_spots == 4
     j, dist = _match(seg.centroids_px, centres)
     assert sorted(j) == [0, 1, 2, 3] and dist.max() < 0.5
@@ -503,12 +506,12 @@ def test_ncut_components_gives_each_component_its_maxima():
 
 @pytest.mark.parametrize("method", ["ncut", "ncut_components"])
 def test_oversized_graph_falls_back_to_watershed(method, monkeypatch):
-    monkeypatch.setattr(S, "_MAX_EMBEDDING_BYTES", 0)
+    monkeypatch.setattr(ncut, "MAX_EMBEDDING_BYTES", 0)
     centres = np.array([[12.0, 14.0], [21.0, 14.0]])
     image = render_spots((28, 34), centres, _unit(narrowband_colours([480.0, 640.0])), radius_px=6.0)
     with pytest.warns(SegmentationWarning, match="too large"):
         seg = SEGMENT_METHODS[method](image)
-    np.testing.assert_array_equal(seg.labels, S.segment_watershed(image).labels)
+    np.testing.assert_array_equal(seg.labels, segment_watershed(image).labels)
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -529,4 +532,4 @@ def test_noise_median_with_many_zeros_equals_numpys():
         for zero_share in (0.0, 0.3, 0.5, 0.7, 1.0):
             d = np.abs(rng.normal(size=n))
             d[rng.random(n) < zero_share] = 0.0
-            assert S._median_positive(d[d > 0], d.size) == np.median(d)
+            assert foreground.median_with_zeros(d[d > 0], d.size) == np.median(d)
