@@ -10,7 +10,8 @@ STAMP := $(VENV)/.installed
 
 .PHONY: demo test bench clean
 
-$(STAMP): pyproject.toml setup.py slrecon/_kernels.pyx
+# the venv, the package installed and its kernels compiled; redone when a kernel source (.pyx) changes
+$(STAMP): pyproject.toml setup.py $(wildcard slrecon/*.pyx slrecon/*/*.pyx)
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'

@@ -1,9 +1,24 @@
-"""The compiled part of slrecon (its metadata is in pyproject.toml): the decoder's inner loops,
-slrecon/_kernels.pyx, built with Cython when the package is installed.
+"""The compiled part of slrecon (its metadata is in pyproject.toml): the decoder's inner loops, one
+Cython module beside each stage that calls it (``KERNEL_MODULES``), built when the package is
+installed; slrecon/__init__.py checks that each one is.
+
+Each kernel is a loop nest that numpy could only express with large temporary arrays or a Python
+loop per spot. Not numba: loading llvmlite's LLVM into a process that runs Mitsuba's LLVM backend
+(drjit) breaks drjit's code generation ("LLVM ERROR: Cannot select"), and slbench renders and
+decodes in one process.
 
 ``-ffp-contract=off``: no fused multiply-adds, whatever flags the Python build or the environment
 add (e.g. -march=x86-64-v3): the kernels then round as their plain C says on every x86-64 CPU, as
 the numpy references in tests/ assume."""
 from setuptools import Extension, setup
 
-setup(ext_modules=[Extension("slrecon._kernels", ["slrecon/_kernels.pyx"], extra_compile_args=["-ffp-contract=off"])])
+#: each module is compiled from the .pyx of the same dotted path
+KERNEL_MODULES = [
+    "slrecon._preprocess_kernels",  # preprocess: block means, halo sums and design; segment colour sums, spread
+    "slrecon.segment._kernels",     # segment: noise differences, H-maxima, watershed, spot mask and measures
+    "slrecon._identify_kernels",    # identify: neighbour-stack alignment
+    "slrecon._geometry_kernels",    # geometry: point-to-polyline (epipolar) distances
+]
+
+setup(ext_modules=[Extension(name, [name.replace(".", "/") + ".pyx"], extra_compile_args=["-ffp-contract=off"])
+                   for name in KERNEL_MODULES])

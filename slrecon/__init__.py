@@ -25,9 +25,11 @@ Stages (one module each; numpy in, numpy out, inputs never modified):
 ``reconstruct`` triangulation of identified spots, rejection by ray-ray residual, PLY/CSV/mesh output
 ``cli``         ``slrecon decode | calibrate | reconstruct | truth-calib`` (``python -m slrecon.cli``)
 ``synthetic_pattern``  probe-like calibrations and exact spot positions on planes/spheres, for tests
-``_kernels``    the decoder's compiled inner loops (Cython, built by ``pip install``): H-maxima
-                reconstruction, watershed, foreground regions, spot masks and measures, the halo
-                model's block means, pair sums and design, stack alignment, epipolar distances
+``_preprocess_kernels``, ``segment._kernels``, ``_identify_kernels``, ``_geometry_kernels``
+                the decoder's compiled inner loops (Cython, built by ``pip install``), each beside the
+                stage that calls it: the halo model's block means, pair sums and design and the
+                segments' colour sums and spread; H-maxima reconstruction, watershed, foreground
+                regions, spot masks and measures; stack alignment; epipolar distances
 
 Typical use on an (H, W, C) float image::
 
@@ -44,11 +46,18 @@ A whole frame::
     res = decode_frame("out/demo", method="ncut")   # or "fast" (watershed)
     res.identification.fibre_id, res.identification.confidence, res.metrics  # metrics: with slsim truth
 """
-try:
-    import slrecon._kernels  # noqa: F401  (compiled with the package)
-except ImportError as err:  # a source tree that was never installed
-    raise ImportError("slrecon._kernels is not built: install the package (`make test`, or "
-                      "`pip install -e .`, which compiles slrecon/_kernels.pyx with Cython)") from err
+import importlib
+
+for _module in ("slrecon._preprocess_kernels", "slrecon._identify_kernels", "slrecon._geometry_kernels",
+                "slrecon.segment._kernels"):  # the compiled kernels (setup.py's KERNEL_MODULES)
+    try:
+        importlib.import_module(_module)
+    except ImportError as err:  # a source tree that was never installed (or not since a .pyx was added)
+        if err.name != _module:
+            raise  # another module is missing (numpy, cv2, ...): its own message says which
+        raise ImportError(f"{_module} is not built: install the package (`make test`, or `pip install -e .`, "
+                          f"which compiles {_module.replace('.', '/')}.pyx with Cython)") from err
+del _module
 from slrecon.preprocess import colour_vectors, remove_specular, smooth, spectral_angle
 from slrecon.segment import SEGMENT_METHODS, Segmentation, SegmentationWarning
 from slrecon.segment import segment as segment_spots

@@ -64,7 +64,7 @@ from slrecon.geometry import Calibration
 from slrecon.identify import STAGES, Identification, IdentifyOptions, identify
 from slrecon.inputs import FrameData, calibration_from_meta, read_frame
 from slrecon.metrics import DecodeMetrics, DetectionMatch, countable_fibres, decode_metrics
-from slrecon._kernels import segment_colour_spread
+from slrecon._preprocess_kernels import segment_colour_spread
 from slrecon.preprocess import (finite_image, channel_sum, channel_sum_and_block_means, colour_vectors, fit_halos,
                                  remove_specular, update_block_means)
 from slrecon.reference import DEFAULT_PLANE_Z_MM, ReferencePattern

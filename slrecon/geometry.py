@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 from slio.calibration import CalibrationData, CalibrationError, save_calibration
-from slrecon._kernels import polyline_distance
+from slrecon._geometry_kernels import polyline_distance
 
 __all__ = ["Calibration", "CalibrationError", "DEFAULT_Z_RANGE_MM", "load_calibration", "save_calibration"]
 

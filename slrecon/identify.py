@@ -65,7 +65,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy.spatial import Delaunay, QhullError
 
-from slrecon._kernels import stack_alignment
+from slrecon._identify_kernels import stack_alignment
 from slrecon.geometry import DEFAULT_Z_RANGE_MM
 from slrecon.preprocess import colour_vectors
 from slrecon.reference import ReferencePattern

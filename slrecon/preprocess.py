@@ -30,8 +30,8 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from slrecon._kernels import (gap_design, gap_pairs, halo_pair_sums, intensity_and_block_means,
-                              segment_channel_sums)
+from slrecon._preprocess_kernels import (gap_design, gap_pairs, halo_pair_sums, intensity_and_block_means,
+                                         segment_channel_sums)
 
 __all__ = ["check_image", "remove_specular", "smooth", "colour_vectors", "spectral_angle", "spot_halos", "SpotHalos",
            "segment_sums", "fit_halos",
@@ -66,9 +66,9 @@ def check_image(image, *, name: str = "image") -> np.ndarray:
 def channel_sum(image: np.ndarray) -> np.ndarray:
     """(H, W) float64 sum over the channels of an (H, W, C) float image, in the image's precision.
 
-    float32: added in channel order (compiled: slrecon._kernels.intensity_and_block_means, ~1.2x
-    faster than a BLAS matrix-vector product, itself ~7x faster than ``image.sum(axis=2)``, and
-    the same sum on every machine); other dtypes: one BLAS matrix-vector product."""
+    float32: added in channel order (compiled: slrecon._preprocess_kernels.intensity_and_block_means,
+    ~1.2x faster than a BLAS matrix-vector product, itself ~7x faster than ``image.sum(axis=2)``,
+    and the same sum on every machine); other dtypes: one BLAS matrix-vector product."""
     if image.dtype == np.float32:
         return intensity_and_block_means(np.ascontiguousarray(image), 0, False, True)[0]
     h, w, c = image.shape
@@ -519,7 +519,7 @@ def fit_halos(image: np.ndarray, labels: np.ndarray, uv: np.ndarray, sums: np.nd
         return empty
     S = raw - area[:, None] * background
     y_c = np.take(means, gaps, axis=1) - background[:, None]  # (C, gaps)
-    # gap design D[c, g, b] = sum_k P_kc phi_b(d_gk) (compiled: slrecon._kernels.gap_design)
+    # gap design D[c, g, b] = sum_k P_kc phi_b(d_gk) (compiled: slrecon._preprocess_kernels.gap_design)
     pj, pk, Q = _segment_kernel_sums(labels, uv, knots, box, checkerboard)
     P = S.copy()
     tau = np.zeros((C, B))
@@ -547,6 +547,6 @@ def _segment_kernel_sums(labels, uv, knots, box=None, checkerboard=False):
     functions at max(|x - x_k|, r0). Returns (j (P,), k (P,), sums (P, B)). labels : 1..N, all
     inside ``box`` (row0, row1, col0, col1; None: anywhere). checkerboard : the sums over the pixels
     with row + column even, scaled by the segment's area over theirs (a quadrature of the smooth
-    hat functions). (Compiled: slrecon._kernels.halo_pair_sums.)"""
+    hat functions). (Compiled: slrecon._preprocess_kernels.halo_pair_sums.)"""
     return halo_pair_sums(np.ascontiguousarray(labels, dtype=np.int32), np.ascontiguousarray(uv, dtype=np.float64),
                           np.ascontiguousarray(knots, dtype=np.float64), box, bool(checkerboard))

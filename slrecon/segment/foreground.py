@@ -18,9 +18,9 @@ pre-processing (Gaussian, sigma 1 px, 7 x 7):
 3. Markers (K = ``n_maxima``): the H-maxima of the clamped s, exactly as
    ``skimage.morphology.h_maxima`` (8-connected plateaus from which every path to a higher plateau
    dips by >= h, and which rise >= h above the floor); computed by a compiled reconstruction
-   (slrecon._kernels; tests check it against skimage).
+   (slrecon.segment._kernels; tests check it against skimage).
 4. Basins: marker-controlled watershed of -s over the pixels above the floor, 4-connected: the
-   algorithm of ``skimage.segmentation.watershed``, compiled in slrecon._kernels (tests
+   algorithm of ``skimage.segmentation.watershed``, compiled in slrecon.segment._kernels (tests
    check they agree).
 5. Mask, the "morphological transform that covers as many spots as possible": in the basin of
    marker k, the pixels with s >= b + mask_fraction x (p_k - b), p_k the marker's height: a
@@ -36,7 +36,7 @@ import cv2
 import numpy as np
 from scipy import ndimage as ndi
 from slrecon.preprocess import blur, channel_sum, check_image, finite_image, row_medians
-from slrecon._kernels import h_maxima_mask, regions_rising_to, row_differences, spot_mask, watershed_4
+from slrecon.segment._kernels import h_maxima_mask, regions_rising_to, row_differences, spot_mask, watershed_4
 from slrecon.segment.result import warn_segmentation
 
 __all__ = ["Foreground", "find_foreground", "h_maxima", "median_with_zeros", "CENTROID_FRACTION",
@@ -83,8 +83,8 @@ class Foreground:
 
 def h_maxima(s: np.ndarray, h: float, floor: float) -> np.ndarray:
     """skimage.morphology.h_maxima(max(s, floor), h) (8-connected): reconstruction by dilation of
-    (s - h) under s (compiled: slrecon._kernels.h_maxima_mask), started from max(s - h, floor),
-    which gives the same reconstruction wherever a maximum exists."""
+    (s - h) under s (compiled: slrecon.segment._kernels.h_maxima_mask), started from
+    max(s - h, floor), which gives the same reconstruction wherever a maximum exists."""
     return h_maxima_mask(np.ascontiguousarray(s, dtype=np.float64), float(h), float(floor))
 
 

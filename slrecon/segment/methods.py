@@ -14,7 +14,7 @@ from collections.abc import Callable
 
 import numpy as np
 from slrecon.preprocess import colour_vectors
-from slrecon._kernels import segment_measures
+from slrecon.segment._kernels import segment_measures
 from slrecon.segment.foreground import Foreground, find_foreground
 from slrecon.segment.ncut import ncut_labels
 from slrecon.segment.result import Segmentation, warn_segmentation
