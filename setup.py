@@ -14,7 +14,7 @@ from setuptools import Extension, setup
 
 #: each module is compiled from the .pyx of the same dotted path
 KERNEL_MODULES = [
-    "slrecon._preprocess_kernels",  # preprocess: block means, halo sums and design; segment colour sums, spread
+    "slrecon._preprocess_kernels",  # preprocess (and decode's colours): block means, halo sums, segment sums
     "slrecon.segment._kernels",     # segment: noise differences, H-maxima, watershed, spot mask and measures
     "slrecon._identify_kernels",    # identify: neighbour-stack alignment
     "slrecon._geometry_kernels",    # geometry: point-to-polyline (epipolar) distances

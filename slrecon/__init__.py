@@ -25,11 +25,11 @@ Stages (one module each; numpy in, numpy out, inputs never modified):
 ``reconstruct`` triangulation of identified spots, rejection by ray-ray residual, PLY/CSV/mesh output
 ``cli``         ``slrecon decode | calibrate | reconstruct | truth-calib`` (``python -m slrecon.cli``)
 ``synthetic_pattern``  probe-like calibrations and exact spot positions on planes/spheres, for tests
-``_preprocess_kernels``, ``segment._kernels``, ``_identify_kernels``, ``_geometry_kernels``
-                the decoder's compiled inner loops (Cython, built by ``pip install``), each beside the
-                stage that calls it: the halo model's block means, pair sums and design and the
-                segments' colour sums and spread; H-maxima reconstruction, watershed, foreground
-                regions, spot masks and measures; stack alignment; epipolar distances
+``_*_kernels``  the decoder's compiled inner loops (Cython, built by ``pip install``), each beside the
+                stage that calls it: ``_preprocess_kernels`` (block means, the halo model's pair sums
+                and design, segment colour sums and spread), ``segment._kernels`` (H-maxima
+                reconstruction, watershed, foreground regions, spot masks and measures),
+                ``_identify_kernels`` (stack alignment), ``_geometry_kernels`` (epipolar distances)
 
 Typical use on an (H, W, C) float image::
 

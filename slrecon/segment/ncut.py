@@ -45,7 +45,7 @@ def _small_grid(fg: Foreground, *, smooth_sigma: float, ksize: int) -> tuple[np.
 
 
 def ncut_labels(fg: Foreground, *, per_component: bool, smooth_sigma: float, ksize: int, r: float, eps1: float,
-                 eps2: float) -> np.ndarray | None:
+                eps2: float) -> np.ndarray | None:
     """Crop labels (h, w) from the normalized cut; None if the graph is too large (caller falls back)."""
     colours, mask_small = _small_grid(fg, smooth_sigma=smooth_sigma, ksize=ksize)
     W, nodes = similarity_graph(colours, mask_small, r=r, eps1=eps1, eps2=eps2)

@@ -113,7 +113,7 @@ def _ritz_pairs(L: sp.csr_matrix, y: np.ndarray, scale: np.ndarray | None) -> tu
 
 
 def subspace_eigh(L: sp.csr_matrix, k: int, start: np.ndarray, *, tol: float = 1e-8,
-                   max_iter: int = 200) -> tuple[np.ndarray, np.ndarray]:
+                  max_iter: int = 200) -> tuple[np.ndarray, np.ndarray]:
     """k smallest eigenpairs of a large sparse PSD L: shift-invert block subspace iteration + Rayleigh-Ritz.
 
     Each step solves (L - sigma I) Y = Q for the block Q of m Ritz vectors (SuperLU, factorised once
