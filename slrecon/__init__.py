@@ -18,8 +18,10 @@ Stages (one module each; numpy in, numpy out, inputs never modified):
                 neighbours, clockwise colour stacks, seeds, propagation by local registration,
                 rejection against the calibration)
 ``metrics``     the paper's Sen/Pre of detection and identification against slsim truth
-``io``          ``read_frame``: slsim frame directories read with numpy/json; atomic output
-``decode``      ``decode_frame`` / ``decode_image``: the whole decoder; ``write_outputs`` (csv, json, figure)
+``inputs``      ``read_frame``: slsim frame directories and image files, read with numpy/json
+``decode``      ``decode_frame`` / ``decode_image``: the whole decoder
+``outputs``     ``write_outputs``: spots.csv, decode.json (and the figure), atomically
+``figures``     ``plot_decode``: decode.png (matplotlib, imported only when a figure is drawn)
 ``calibrate``   camera (OpenCV Zhang, checkerboard) and projector (rays through one centre) calibration
 ``reconstruct`` triangulation of identified spots, rejection by ray-ray residual, PLY/CSV/mesh output
 ``cli``         ``slrecon decode | calibrate | reconstruct | truth-calib`` (``python -m slrecon.cli``)
@@ -59,7 +61,8 @@ from slrecon.identify import Identification, IdentifyOptions
 from slrecon.identify import identify as identify_spots
 from slrecon.metrics import DecodeMetrics, decode_metrics
 from slrecon.inputs import read_frame
-from slrecon.decode import DecodeResult, decode_frame, decode_image, write_outputs
+from slrecon.decode import DecodeResult, decode_frame, decode_image
+from slrecon.outputs import write_outputs
 from slrecon.geometry import CalibrationError, save_calibration
 from slrecon.calibrate import (CalibrationInputError, CalibrationWarning, CameraCalibration, Checkerboard,
                                PoseSpots, ProjectorCalibration, calibrate_camera, calibrate_frames,

@@ -52,9 +52,10 @@ from slio.errors import InputError, OutputExistsError, run_command
 from slio.filters import load_filter_set
 from slrecon.calibrate import (CameraCalibrationOptions, Checkerboard, ProjectorCalibrationOptions, calibrate_frames,
                                truth_calibration)
-from slrecon.decode import METHOD_ALIASES, decode_frame, write_outputs
+from slrecon.decode import METHOD_ALIASES, decode_frame
 from slrecon.geometry import load_calibration, save_calibration
 from slrecon.inputs import IMAGE_SUFFIXES, read_frame, read_image
+from slrecon.outputs import write_outputs
 from slrecon.reconstruct import ReconstructOptions, reconstruct_frame, write_reconstruction
 
 __all__ = ["main", "build_parser"]

@@ -1,10 +1,11 @@
-"""Light-pattern decoding of one SL image: pre-processing, spot segmentation, colour, wavelength,
-identification (paper Section 2.4), metrics against truth when the frame has it, and outputs.
+"""Light-pattern decoding of one SL image: pre-processing, spot segmentation, colour, wavelength and
+identification (paper Section 2.4).
 
 ``decode_image`` works on any (H, W, C) image with a ``ReferencePattern``; ``decode_frame`` reads
 a frame directory (slrecon.inputs), builds the reference from its calibration and filter set,
-decodes and scores it (slrecon.metrics); ``write_outputs`` writes ``spots.csv``, ``decode.json``
-and ``decode.png`` atomically (a temporary directory renamed into place).
+decodes it and scores it against the frame's truth when it has one
+(slrecon.metrics.score_against_truth). The outputs (spots.csv, decode.json) are slrecon.outputs',
+the figure slrecon.figures'.
 
 Per spot (after segmentation):
 
@@ -45,25 +46,19 @@ dropped before identification: they are hot pixels or noise (a real spot covers 
 """
 from __future__ import annotations
 
-import csv
-import io as _io
-import json
 import time
 import warnings
 import weakref
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
-from slio.atomic import write_dir_atomic
 from slio.errors import InputError
 from slio.filters import FilterSet, filter_set_from_record
-from slio.jsonable import json_ready
 from slrecon.geometry import Calibration
-from slrecon.identify import STAGES, Identification, IdentifyOptions, identify
+from slrecon.identify import Identification, IdentifyOptions, identify
 from slrecon.inputs import FrameData, calibration_from_meta, read_frame
-from slrecon.metrics import DecodeMetrics, DetectionMatch, countable_fibres, decode_metrics
+from slrecon.metrics import DecodeMetrics, DetectionMatch, score_against_truth
 from slrecon._kernels import segment_colour_spread
 from slrecon.preprocess import (finite_image, channel_sum, channel_sum_and_block_means, colour_vectors, fit_halos,
                                  remove_specular, update_block_means)
@@ -71,8 +66,8 @@ from slrecon.reference import DEFAULT_PLANE_Z_MM, ReferencePattern
 from slrecon.segment import segment
 from slrecon.wavelength import WavelengthLUT
 
-__all__ = ["DecodeResult", "decode_image", "decode_frame", "write_outputs", "plot_decode", "METHOD_ALIASES",
-           "DecodeError"]
+__all__ = ["DecodeResult", "decode_image", "decode_frame", "METHOD_ALIASES", "DecodeError", "HALO_MODEL_ERROR",
+           "REAL_NOISE_K"]
 
 #: relative error of the modelled halo light (module docstring: colour_sigma)
 HALO_MODEL_ERROR = 0.8
@@ -283,159 +278,9 @@ def decode_frame(frame, *, method: str = "ncut", filters: FilterSet | None = Non
     reference = ReferencePattern.from_calibration(calibration, filters, plane_z_mm=plane_z_mm)
     res = decode_image(fd.image, reference, channel_scale=fd.channel_scale, method=method, filters=filters,
                        identify_options=identify_options, **kwargs)
-    metrics = match = None
-    if fd.truth is not None and "u_px" in fd.truth["spots"]:
-        sp = fd.truth["spots"]
-        truth_uv = np.stack([sp["u_px"], sp["v_px"]], axis=1).astype(np.float64)
-        visible = np.asarray(sp["status"]) == "visible"
-        sensor = fd.record.get("sensor") or {}
-        read_noise = sensor.get("read_noise_e") if fd.meta.get("image_units", "").startswith("mean photo-electrons") \
-            else None
-        truth_img = fd.truth["image"] if fd.truth["image"] is not None else fd.image
-        countable = countable_fibres(visible, fd.truth["label"], truth_img, truth_uv_px=truth_uv,
-                                     read_noise_e=read_noise)
-        # truth rows are fibre ids (slsim's spot table is one row per fibre, in id order); compare the
-        # reference's ids, not its row indices (a calibration may lack fibres)
-        metrics, match = decode_metrics(res.centroids_px, res.identification.fibre_id, truth_uv, visible,
-                                        fd.truth["label"], countable)
+    metrics, match = score_against_truth(fd, res.centroids_px, res.identification.fibre_id)
     info = dict(res.info)
     info.update(frame=str(fd.path), image_source=fd.source, filters=filters.source,
                 calibration_warnings=cal_warnings, plane_z_mm=plane_z_mm)
     return DecodeResult(**{**res.__dict__, "metrics": metrics, "match": match, "channels": fd.channels,
                            "info": info})
-
-
-# --- outputs -----------------------------------------------------------------------------------------
-
-def _spots_csv(res: DecodeResult) -> str:
-    buf = _io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    ident = res.identification
-    head = ["spot", "u_px", "v_px", "area_px", "intensity"] + [f"colour_{c}" for c in res.channels] + \
-        ["colour_sigma_rad", "halo_fraction", "wavelength_nm", "wavelength_unc_nm", "fibre_id", "confidence",
-         "stage"]
-    if res.match is not None:
-        head.append("truth_fibre_id")
-    w.writerow(head)
-    for i in range(res.n_spots):
-        row = [i, f"{res.centroids_px[i, 0]:.4f}", f"{res.centroids_px[i, 1]:.4f}", int(res.area_px[i]),
-               f"{res.intensity[i]:.6g}"] + [f"{v:.6f}" for v in res.colour[i]] + \
-              [f"{res.colour_sigma[i]:.6g}", "" if res.halo_fraction is None else f"{res.halo_fraction[i]:.4g}",
-               f"{res.wavelength_nm[i]:.3f}", f"{res.wavelength_unc_nm[i]:.3f}",
-               int(ident.fibre_id[i]), f"{ident.confidence[i]:.4f}", STAGES[int(ident.stage[i])]]
-        if res.match is not None:
-            row.append(int(res.match.truth_fibre[i]))  # truth rows are fibre ids (-1: no true spot)
-        w.writerow(row)
-    return buf.getvalue()
-
-
-def decode_summary(res: DecodeResult) -> dict:
-    ident = res.identification
-    out = {"method": res.method, "channels": list(res.channels), "n_spots": res.n_spots,
-           "n_identified": ident.n_identified, "n_seeds": int(np.sum(ident.stage == 1)),
-           "dropped_small_spots": res.dropped_small, "timings_s": res.timings_s, **res.info}
-    out["metrics"] = res.metrics.to_dict() if res.metrics is not None else None
-    return json_ready(out)
-
-
-def write_outputs(res: DecodeResult, out_dir, *, figure: bool = True) -> Path:
-    """spots.csv, decode.json and (``figure``) decode.png into ``out_dir``, atomically."""
-    def writer(tmp: Path):
-        (tmp / "spots.csv").write_text(_spots_csv(res))
-        (tmp / "decode.json").write_text(json.dumps(decode_summary(res), indent=1))
-        if figure:
-            plot_decode(res, tmp / "decode.png")
-
-    return write_dir_atomic(out_dir, writer, overwrite=True)
-
-
-def _wavelength_rgb(wl_nm) -> np.ndarray:
-    """(N,) nm -> (N, 3) display colours (a spectral colormap over 420-750 nm)."""
-    import matplotlib
-
-    cmap = matplotlib.colormaps["nipy_spectral"]
-    x = np.clip((np.asarray(wl_nm, dtype=np.float64) - 400.0) / 380.0, 0.05, 0.95)
-    return np.asarray(cmap(np.nan_to_num(x, nan=0.5)))[:, :3]
-
-
-def _false_colour(display: np.ndarray, reference: ReferencePattern) -> np.ndarray:
-    """Channels -> display RGB: each channel painted with the colour of the wavelength it sees best."""
-    C = display.shape[2]
-    # the wavelength each channel responds to most, from the reference (fibre colours)
-    wl = reference.wavelength_nm
-    ok = np.isfinite(wl) & np.any(reference.colour != 0, axis=1)
-    if ok.any():
-        w4 = reference.colour[ok] ** 4
-        peak = (wl[ok] @ w4) / np.maximum(w4.sum(axis=0), 1e-12)
-    else:
-        peak = np.linspace(450, 700, C)
-    rgb = np.tensordot(np.clip(display, 0, None), _wavelength_rgb(peak), axes=([2], [0]))
-    top = np.percentile(rgb.max(axis=2), 99.9)
-    return np.clip(rgb / max(top, 1e-30), 0, 1) ** 0.6
-
-
-def plot_decode(res: DecodeResult, path, *, image: np.ndarray | None = None) -> None:
-    """A figure like the paper's Fig. 4: left the SL image with segment boundaries (white), the
-    Delaunay neighbour graph (red) and fibre labels; right the reference pattern with its graph
-    and labels; lines join each identified spot to its fibre in the reference (green: correct or
-    no truth, orange: wrong against the truth)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.collections import LineCollection
-    from matplotlib.patches import ConnectionPatch
-    from skimage.segmentation import find_boundaries
-
-    ident, ref = res.identification, res.reference
-    disp = image if image is not None else res.display
-    fig, (a0, a1) = plt.subplots(1, 2, figsize=(15, 7), facecolor="black")
-    for ax in (a0, a1):
-        ax.set_facecolor("black")
-        ax.set_xticks([])
-        ax.set_yticks([])
-    uv = res.centroids_px
-    if disp is not None:
-        rgb = _false_colour(np.asarray(disp, dtype=np.float32), ref)
-        rgb[find_boundaries(res.labels, mode="inner")] = 1.0
-        a0.imshow(rgb, interpolation="nearest")
-    if len(uv):
-        lo, hi = uv.min(axis=0) - 40, uv.max(axis=0) + 40
-        a0.set_xlim(lo[0], hi[0])
-        a0.set_ylim(hi[1], lo[1])
-    segs = [(uv[i], uv[j]) for i, n in enumerate(ident.neighbours) for j in n if j > i]
-    a0.add_collection(LineCollection(segs, colors="red", linewidths=0.6, alpha=0.8))
-    for i in range(res.n_spots):
-        if ident.fibre[i] >= 0:
-            a0.text(uv[i, 0] + 3, uv[i, 1] - 3, str(int(ident.fibre_id[i])), color="white", fontsize=6)
-    a0.set_title(f"SL image: {res.n_spots} spots, {ident.n_identified} identified ({res.method})", color="white")
-    ruv = ref.uv_px
-    okr = np.all(np.isfinite(ruv), axis=1)
-    a1.scatter(ruv[okr, 0], ruv[okr, 1], s=40, c=_wavelength_rgb(ref.wavelength_nm[okr]), edgecolors="white",
-               linewidths=0.3)
-    rsegs = [(ruv[i], ruv[j]) for i, n in enumerate(ident.reference_neighbours) for j in n if j > i]
-    a1.add_collection(LineCollection(rsegs, colors="red", linewidths=0.6, alpha=0.8))
-    for f in np.flatnonzero(okr):
-        a1.text(ruv[f, 0] + 2, ruv[f, 1] - 2, str(int(ref.fibre_id[f])), color="white", fontsize=6)
-    if okr.any():
-        lo, hi = ruv[okr].min(axis=0) - 20, ruv[okr].max(axis=0) + 20
-        a1.set_xlim(lo[0], hi[0])
-        a1.set_ylim(hi[1], lo[1])
-    a1.set_aspect("equal")
-    a1.set_title(f"reference pattern (plane z = {ref.plane_z_mm:g} mm)", color="white")
-    title = ""
-    if res.metrics is not None:
-        m = res.metrics
-        title = (f"detection Sen {100 * m.sen_d:.1f} % Pre {100 * m.pre_d:.1f} %   "
-                 f"identification Sen {100 * m.sen_i:.1f} % Pre {100 * m.pre_i:.1f} %")
-    fig.suptitle(title, color="white")
-    for i in np.flatnonzero(ident.fibre >= 0):
-        f = ident.fibre[i]
-        wrong = res.match is not None and res.match.truth_fibre[i] != f
-        con = ConnectionPatch(xyA=uv[i], coordsA=a0.transData, xyB=ruv[f], coordsB=a1.transData,
-                              color="orange" if wrong else "lime", linewidth=0.3 if not wrong else 0.8,
-                              alpha=0.35 if not wrong else 0.9)
-        fig.add_artist(con)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110, facecolor="black")
-    plt.close(fig)

@@ -23,6 +23,10 @@ x sqrt(read_noise^2 + peak), the temporal noise at the peak; without one, peak >
 fibre's label pixels and the channels (the truth position's pixel when the region is empty).
 Fibres correctly detected are added to the truth set whatever their signal (a spot the decoder
 found is detectable), so Sen_d <= 1.
+
+``score_against_truth`` applies all of this to a decoded frame (``slrecon.decode.decode_frame``
+calls it): the frame's truth spot table, label image and noise-free image, and its sensor's read
+noise when the image is in photo-electrons.
 """
 from __future__ import annotations
 
@@ -30,8 +34,10 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from slrecon.inputs import FrameData
+
 __all__ = ["DetectionMatch", "DecodeMetrics", "match_detections", "countable_fibres", "decode_metrics",
-           "metrics_from_counts"]
+           "metrics_from_counts", "score_against_truth"]
 
 
 @dataclass(frozen=True)
@@ -178,3 +184,24 @@ def decode_metrics(centroids_px, assigned_fibre, truth_uv_px, visible, label, co
     T_ia = int((assigned >= 0).sum())
     T_ic = int(np.sum(correct_det & (assigned == m.truth_fibre)))
     return metrics_from_counts(T_da, T_dm, T_dc, T_ia, T_dm, T_ic), m
+
+
+def score_against_truth(frame: FrameData, centroids_px, fibre_id) -> tuple[DecodeMetrics | None,
+                                                                        DetectionMatch | None]:
+    """The paper's metrics of a frame's decoding against its truth: centroids_px (N, 2) detections,
+    fibre_id (N,) the fibre id identification gave each (-1 none). (None, None) when the frame has no
+    truth spot positions (a real image, or a frame written without truth)."""
+    if frame.truth is None or "u_px" not in frame.truth["spots"]:
+        return None, None
+    sp = frame.truth["spots"]
+    truth_uv = np.stack([sp["u_px"], sp["v_px"]], axis=1).astype(np.float64)
+    visible = np.asarray(sp["status"]) == "visible"
+    sensor = frame.record.get("sensor") or {}
+    read_noise = sensor.get("read_noise_e") if frame.meta.get("image_units", "").startswith("mean photo-electrons") \
+        else None
+    truth_img = frame.truth["image"] if frame.truth["image"] is not None else frame.image
+    countable = countable_fibres(visible, frame.truth["label"], truth_img, truth_uv_px=truth_uv,
+                                 read_noise_e=read_noise)
+    # truth rows are fibre ids (slsim's spot table is one row per fibre, in id order); compare the
+    # reference's ids, not its row indices (a calibration may lack fibres)
+    return decode_metrics(centroids_px, fibre_id, truth_uv, visible, frame.truth["label"], countable)

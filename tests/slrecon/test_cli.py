@@ -152,12 +152,12 @@ def test_channel_mismatch_in_the_frame_itself(frames, tmp_path, capsys):
 def test_output_is_atomic_on_failure(frames, tmp_path, monkeypatch, capsys):
     """A failure while writing (here: the figure) leaves neither the output nor a partial directory;
     an error that is not the input's is a bug: its traceback and a request to report it, status 70."""
-    import slrecon.decode as D
+    import slrecon.outputs
 
     def boom(*a, **k):
         raise RuntimeError("figure failed")
 
-    monkeypatch.setattr(D, "plot_decode", boom)
+    monkeypatch.setattr(slrecon.outputs, "plot_decode", boom)
     out = tmp_path / "o"
     assert main(["decode", str(frames["rgb"]), "--method", "fast", "--out", str(out)]) == 70
     err = capsys.readouterr().err
