@@ -13,7 +13,7 @@ A suite file::
     spp = 4
     width_px = 320                      # optional; default the sensor camera's (1024 x 768)
     height_px = 240
-    methods = ["fast"]                  # decoder methods (ncut, fast)
+    methods = ["fast"]                  # decoder methods (slrecon.decode.DECODE_METHODS: ncut, fast, ncut_components)
     seeds = [0]
     manual = true                       # also score "manual" decoding (the truth correspondences)
     identify = { colour_floor_rad = 0.01 }   # optional slrecon.identify.IdentifyOptions fields for the decoder
@@ -44,11 +44,10 @@ from typing import Any
 
 from slio.errors import InputError
 from slio.validate import ConfigError, as_float, as_int, as_vector, check_keys, read_toml, typed_fields
+from slrecon.decode import DECODE_METHODS
 
-__all__ = ["Pose", "SceneSpec", "Suite", "load_suite", "suite_from_table", "apply_overrides", "camera_label",
-           "DECODER_METHODS"]
+__all__ = ["Pose", "SceneSpec", "Suite", "load_suite", "suite_from_table", "apply_overrides", "camera_label"]
 
-DECODER_METHODS = ("ncut", "fast")
 _TOKEN = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)((?:\[\d+\])*)")
 
 
@@ -321,7 +320,7 @@ def suite_from_table(data: dict, path: Path) -> Suite:
                                                                      minimum=0, strict_min=True),
                   spp=as_int(data.get("spp", 8), source=src, field="spp", minimum=1), **size,
                   methods=_str_list({"methods": data.get("methods", ["ncut"])}, "methods", source=src,
-                                    allowed=DECODER_METHODS),
+                                    allowed=tuple(DECODE_METHODS)),
                   seeds=tuple(as_int(s, source=src, field=f"seeds[{i}]", minimum=0) for i, s in enumerate(seeds)),
                   manual=manual, tolerance=tuple((str(k), str(v)) for k, v in tolerance.items()))
     suite.sensor_config()  # a bad sensor_set value fails here, naming the field

@@ -61,7 +61,7 @@ from slrecon.identify import Identification, IdentifyOptions
 from slrecon.identify import identify as identify_spots
 from slrecon.metrics import DecodeMetrics, decode_metrics
 from slrecon.inputs import read_frame
-from slrecon.decode import DecodeResult, decode_frame, decode_image
+from slrecon.decode import DECODE_METHODS, DecodeResult, decode_frame, decode_image
 from slrecon.outputs import write_outputs
 from slrecon.geometry import CalibrationError, save_calibration
 from slrecon.calibrate import (CalibrationInputError, CalibrationWarning, CameraCalibration, Checkerboard,
@@ -72,8 +72,9 @@ from slrecon.reconstruct import ReconstructOptions, Reconstruction, reconstruct_
 __all__ = ["colour_vectors", "remove_specular", "smooth", "spectral_angle", "SEGMENT_METHODS", "Segmentation",
            "SegmentationWarning", "segment_spots", "WavelengthLUT", "Calibration", "load_calibration",
            "FilterSet", "load_filter_set", "ReferencePattern", "Identification", "IdentifyOptions",
-           "identify_spots", "DecodeMetrics", "decode_metrics", "read_frame", "DecodeResult", "decode_frame",
-           "decode_image", "write_outputs", "CalibrationError", "save_calibration", "CalibrationInputError",
-           "CalibrationWarning", "CameraCalibration", "Checkerboard", "PoseSpots", "ProjectorCalibration",
-           "calibrate_camera", "calibrate_frames", "calibrate_projector", "calibration_from_results",
-           "truth_calibration", "ReconstructOptions", "Reconstruction", "reconstruct_frame", "triangulate_spots"]
+           "identify_spots", "DecodeMetrics", "decode_metrics", "read_frame", "DECODE_METHODS", "DecodeResult",
+           "decode_frame", "decode_image", "write_outputs", "CalibrationError", "save_calibration",
+           "CalibrationInputError", "CalibrationWarning", "CameraCalibration", "Checkerboard", "PoseSpots",
+           "ProjectorCalibration", "calibrate_camera", "calibrate_frames", "calibrate_projector",
+           "calibration_from_results", "truth_calibration", "ReconstructOptions", "Reconstruction", "reconstruct_frame",
+           "triangulate_spots"]

@@ -602,7 +602,7 @@ def calibrate_frames(targets, *, board: Checkerboard | None = None, truth_corres
     ``Calibration`` with its quality record (the warnings raised on the way are in it too).
 
     targets : pose directories. board : default each frame's ``target`` record. method : the
-    decoder's segmentation. decode_calibration : the prior calibration the decoder identifies spots
+    decoder (slrecon.decode.DECODE_METHODS). decode_calibration : the prior calibration the decoder identifies spots
     with (default each SL frame's own). filters : the decoder's (default the frame record's)."""
     targets = [Path(t) for t in targets]
     if not targets:

@@ -1,6 +1,6 @@
 """Command line: ``slrecon decode``, ``slrecon calibrate``, ``slrecon reconstruct``, ``slrecon truth-calib``.
 
-    slrecon decode FRAME_DIR [--method ncut|fast] --out DIR [--filters CURVES.csv|BANDS.toml|rgb|ms8]
+    slrecon decode FRAME_DIR [--method ncut|fast|ncut_components] --out DIR [--filters CURVES.csv|BANDS.toml|rgb|ms8]
                    [--calib FILE.json] [--plane-z-mm 100] [--image image_dn|image] [--no-figure] [--force]
     slrecon decode IMAGE.{png,tif,tiff,npy,npz} --filters ... --calib FILE.json --out DIR [--black-level DN] ...
 
@@ -12,6 +12,7 @@ records neither, so it needs ``--filters`` and ``--calib``; ``--black-level`` is
 (default 0; a frame records its own). Writes DIR/spots.csv, DIR/decode.json (with the paper's
 detection and identification metrics when the frame has truth) and DIR/decode.png, atomically.
 Bad input prints one line ``slrecon: error: <file>: <field>: ...`` and exits with 2.
+``--method`` (of every command) is a decoder of slrecon.decode.DECODE_METHODS.
 
     slrecon calibrate TARGET... --out CALIB.json [--board COLSxROWS --square-mm S [--hollow-fraction H]]
                    [--truth-correspondences]
@@ -52,7 +53,7 @@ from slio.errors import InputError, OutputExistsError, run_command
 from slio.filters import load_filter_set
 from slrecon.calibrate import (CameraCalibrationOptions, Checkerboard, ProjectorCalibrationOptions, calibrate_frames,
                                truth_calibration)
-from slrecon.decode import METHOD_ALIASES, decode_frame
+from slrecon.decode import DECODE_METHODS, decode_frame
 from slrecon.geometry import load_calibration, save_calibration
 from slrecon.inputs import IMAGE_SUFFIXES, read_frame, read_image
 from slrecon.outputs import write_outputs
@@ -74,8 +75,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("frame", type=Path, metavar="FRAME_OR_IMAGE",
                    help="frame directory (frame.json + arrays.npz, as written by slsim render) or an image file "
                         f"({', '.join(IMAGE_SUFFIXES)}; needs --filters and --calib)")
-    d.add_argument("--method", choices=("ncut", "fast", "ncut_components"), default="ncut",
-                   help="segmentation: ncut (the paper's normalized cut) or fast (watershed); default ncut")
+    d.add_argument("--method", choices=tuple(DECODE_METHODS), default="ncut",
+                   help="segmentation: ncut (the paper's normalized cut), fast (watershed) or ncut_components "
+                        "(normalized cut per connected component); default ncut")
     d.add_argument("--out", type=Path, required=True, help="output directory (replaced atomically)")
     d.add_argument("--filters", default=None,
                    help="filter curves: CSV (wavelength_nm + one column per channel), TOML band list, rgb or ms8 "
@@ -89,7 +91,6 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--no-figure", action="store_true", help="do not write decode.png")
     d.add_argument("--force", action="store_true", help="replace --out if it exists")
 
-    methods = ("ncut", "fast", "ncut_components")
     c = sub.add_parser("calibrate", help="calibrate camera and projector from checkerboard poses")
     c.add_argument("targets", type=Path, nargs="+", metavar="TARGET",
                    help="one board pose each: a frame directory with a white-light image (arrays white_image_dn or "
@@ -103,7 +104,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "default 0, solid squares)")
     c.add_argument("--truth-correspondences", action="store_true",
                    help="take the spots from the frames' truth instead of decoding them")
-    c.add_argument("--method", choices=methods, default="ncut", help="the decoder's segmentation (default ncut)")
+    c.add_argument("--method", choices=tuple(DECODE_METHODS), default="ncut",
+                   help="the decoder's segmentation (as for decode; default ncut)")
     c.add_argument("--decode-calib", type=Path, default=None,
                    help="prior calibration the decoder identifies spots with (default: each SL frame's own)")
     c.add_argument("--filters", default=None, help="the decoder's filter curves (as for decode)")
@@ -119,7 +121,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("frame", type=Path, help="frame directory")
     r.add_argument("--calib", type=Path, required=True, help="calibration file (or a frame.json)")
     r.add_argument("--out", type=Path, required=True, help="output directory (replaced atomically)")
-    r.add_argument("--method", choices=methods, default="ncut", help="the decoder's segmentation (default ncut)")
+    r.add_argument("--method", choices=tuple(DECODE_METHODS), default="ncut",
+                   help="the decoder's segmentation (as for decode; default ncut)")
     r.add_argument("--filters", default=None, help="the decoder's filter curves (as for decode)")
     r.add_argument("--image", choices=("image_dn", "image"), default="image_dn", help="which array to decode")
     r.add_argument("--truth-correspondences", action="store_true",
@@ -158,9 +161,8 @@ def _decode(args) -> str:
         fd = read_frame(args.frame, prefer=args.image)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # recorded in decode.json instead
-        res = decode_frame(fd, method=METHOD_ALIASES[args.method], filters=filters, calibration=calibration,
+        res = decode_frame(fd, method=args.method, filters=filters, calibration=calibration,
                            plane_z_mm=args.plane_z_mm)
-    res = type(res)(**{**res.__dict__, "method": args.method})
     write_outputs(res, args.out, figure=not args.no_figure)
     line = f"wrote {args.out}: {res.n_spots} spots, {res.identification.n_identified} identified"
     if res.metrics is not None:
@@ -193,7 +195,7 @@ def _calibrate(args) -> str:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # calibrate_frames records its warnings in the quality record, printed below
         cal = calibrate_frames(args.targets, board=board, truth_correspondences=args.truth_correspondences,
-                               method=METHOD_ALIASES[args.method], decode_calibration=decode_cal, filters=filters,
+                               method=args.method, decode_calibration=decode_cal, filters=filters,
                                camera_options=CameraCalibrationOptions(fix_k3=args.fix_k3,
                                                                        zero_tangent=args.zero_tangent),
                                projector_options=popts)
@@ -215,7 +217,7 @@ def _reconstruct(args) -> str:
     cal = load_calibration(args.calib)
     fd = read_frame(args.frame, prefer=args.image)
     filters = load_filter_set(args.filters) if args.filters else None
-    rec, faces, summary = reconstruct_frame(fd, cal, method=METHOD_ALIASES[args.method], filters=filters,
+    rec, faces, summary = reconstruct_frame(fd, cal, method=args.method, filters=filters,
                                             truth_correspondences=args.truth_correspondences,
                                             plane_z_mm=args.plane_z_mm, options=opts)
     summary["calibration"] = str(args.calib)

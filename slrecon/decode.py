@@ -7,6 +7,12 @@ decodes it and scores it against the frame's truth when it has one
 (slrecon.metrics.score_against_truth). The outputs (spots.csv, decode.json) are slrecon.outputs',
 the figure slrecon.figures'.
 
+Methods (``DECODE_METHODS``, the one table the command lines and benchmark suites take their
+choices from): the decoder's name -> the slrecon.segment method it segments with: "ncut" (the
+paper's normalized cut), "fast" (the marker-controlled watershed) and "ncut_components" (the
+normalized cut of each connected component). ``DecodeResult.method`` is the decoder's name as
+given, ``info["segment_method"]`` the segmentation's.
+
 Per spot (after segmentation):
 
 * colour: the unit vector of the spot's own light, each channel multiplied by ``channel_scale``
@@ -66,7 +72,7 @@ from slrecon.reference import DEFAULT_PLANE_Z_MM, ReferencePattern
 from slrecon.segment import segment
 from slrecon.wavelength import WavelengthLUT
 
-__all__ = ["DecodeResult", "decode_image", "decode_frame", "METHOD_ALIASES", "DecodeError", "HALO_MODEL_ERROR",
+__all__ = ["DECODE_METHODS", "DecodeResult", "decode_image", "decode_frame", "DecodeError", "HALO_MODEL_ERROR",
            "REAL_NOISE_K"]
 
 #: relative error of the modelled halo light (module docstring: colour_sigma)
@@ -74,8 +80,8 @@ HALO_MODEL_ERROR = 0.8
 #: the H-maxima height must be >= this many sigma of the real (correlated) noise (module docstring)
 REAL_NOISE_K = 4.0
 
-#: command-line method names -> slrecon.segment methods ("fast" is the watershed)
-METHOD_ALIASES = {"ncut": "ncut", "fast": "watershed", "watershed": "watershed", "ncut_components": "ncut_components"}
+#: the decoder's methods: name -> the slrecon.segment method it segments with (module docstring)
+DECODE_METHODS = {"ncut": "ncut", "fast": "watershed", "ncut_components": "ncut_components"}
 
 
 class DecodeError(InputError):
@@ -157,9 +163,10 @@ def decode_image(image: np.ndarray, reference: ReferencePattern, *, channel_scal
     """Decode one image (H, W, C) float (linear; black level removed) against ``reference``.
 
     channel_scale : (C,) per-channel factors before colours are taken (default ones).
-    method : "ncut", "fast" (= "watershed") or "ncut_components". filters : for the wavelength
-    estimate (None: wavelengths NaN). specular : run the paper's highlight removal first (for C >= 3:
-    with one or two channels every bright pixel looks white). NaN/inf pixels count as 0 (a warning).
+    method : the decoder, a ``DECODE_METHODS`` name ("ncut", "fast" or "ncut_components"), kept as
+    given in the result's ``method``. filters : for the wavelength estimate (None: wavelengths NaN).
+    specular : run the paper's highlight removal first (for C >= 3: with one or two channels every
+    bright pixel looks white). NaN/inf pixels count as 0 (a warning).
     halo : take colours from the spots' own light, the neighbours' halos removed (module docstring).
     """
     image = np.asarray(image)
@@ -171,9 +178,9 @@ def decode_image(image: np.ndarray, reference: ReferencePattern, *, channel_scal
     if filters is not None and filters.n_channels != C:
         raise DecodeError(f"filters: {filters.n_channels} channels ({', '.join(filters.names)}) but the image has {C}")
     try:
-        seg_method = METHOD_ALIASES[method]
+        seg_method = DECODE_METHODS[method]
     except KeyError:
-        raise DecodeError(f"method: expected one of {', '.join(METHOD_ALIASES)}, got {method!r}") from None
+        raise DecodeError(f"method: expected one of {', '.join(DECODE_METHODS)}, got {method!r}") from None
     if image.dtype == np.bool_ or not np.issubdtype(image.dtype, np.integer) and not np.issubdtype(
             image.dtype, np.floating):
         raise DecodeError(f"image: expected real numbers (an integer or floating-point dtype), got dtype {image.dtype}")

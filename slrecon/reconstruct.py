@@ -214,8 +214,9 @@ def _stats(x: np.ndarray) -> dict:
 def reconstruct_frame(frame, calibration: Calibration, *, method: str = "ncut", filters=None,
                       truth_correspondences: bool = False, plane_z_mm: float = DEFAULT_PLANE_Z_MM,
                       options: ReconstructOptions | None = None) -> tuple[Reconstruction, np.ndarray | None, dict]:
-    """Decode an slsim frame directory (or FrameData) with ``calibration`` and triangulate its spots
-    (or, with ``truth_correspondences``, its visible fibres' true image positions). Returns
+    """Decode an slsim frame directory (or FrameData) with ``calibration`` and the decoder ``method``
+    (slrecon.decode.DECODE_METHODS) and triangulate its spots (or, with ``truth_correspondences``,
+    its visible fibres' true image positions). Returns
     (reconstruction, mesh faces (T, 3) or None, summary dict for reconstruct.json); the summary has
     the surface error against the frame's ``scene.ply`` when the frame has one."""
     opts = options or ReconstructOptions()

@@ -408,9 +408,9 @@ def test_cli_calibrate(pose_dirs, tmp_path, capsys, mode):
     assert "camera RMS" in stdout and "(1 skipped)" in stdout
     cal, truth = load_calibration(out), probe()
     # truth correspondences: as test_projector_calibration_recovers_centre_and_rays (6 poses). The
-    # decoder (watershed, identification against the frame's reference) identifies ~93 % of the
-    # spots with precision 1: not the spectrum's ends (fibres 0-2 and 119-126: the 8 bands cannot
-    # tell their colours apart), which are reported as uncalibrated instead of being given a ray.
+    # decoder ("fast": the watershed; identification against the frame's reference) identifies ~93 %
+    # of the spots with precision 1: not the spectrum's ends (fibres 0-2 and 119-126: the 8 bands
+    # cannot tell their colours apart), which are reported as uncalibrated instead of being given a ray.
     assert np.linalg.norm(cal.projector_centre_mm - truth.projector_centre_mm) < 0.25
     assert cal.centre_wavelength_nm is not None
     q = json.loads(out.read_text())["quality"]
@@ -421,7 +421,7 @@ def test_cli_calibrate(pose_dirs, tmp_path, capsys, mode):
         assert "slrecon: warning: projector calibration: " in err and f" {missing[-1]} (" in err
     err_deg = _angle_deg(cal.ray_direction, truth.ray_direction[truth.ray_index(cal.fibre_id)])
     assert np.median(err_deg) < 0.15
-    assert q["skipped_poses"] == [str(blank)] and q["spots"] == ("truth" if mode == "truth" else "decoder (watershed)")
+    assert q["skipped_poses"] == [str(blank)] and q["spots"] == ("truth" if mode == "truth" else "decoder (fast)")
     code, _, err = _run(args, capsys)
     assert code == 2 and err == f"slrecon: error: {out}: already exists (use --force to replace it)\n"
 

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from tests.conftest import CSV_PROVENANCE
-from slrecon.cli import main
+from slrecon.cli import build_parser, main
+from slrecon.decode import DECODE_METHODS
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -46,6 +47,7 @@ def test_decode_writes_spots_json_and_figure(frames, tmp_path, capsys, camera, m
     summary = json.loads((out / "decode.json").read_text())
     m = summary["metrics"]
     assert summary["method"] == method and summary["image_source"] == "image_dn"
+    assert summary["segment_method"] == DECODE_METHODS[method]  # "fast" segments with the watershed
     assert m["sen_d"] >= 0.95 and m["pre_d"] >= 0.98 and m["pre_i"] >= 0.99 and m["sen_i"] >= 0.9
     with (out / "spots.csv").open() as f:
         rows = list(csv.DictReader(f))
@@ -163,6 +165,32 @@ def test_output_is_atomic_on_failure(frames, tmp_path, monkeypatch, capsys):
     err = capsys.readouterr().err
     assert "RuntimeError: figure failed" in err and "this is a bug in slrecon" in err
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("command", [["decode", "f"], ["calibrate", "t"], ["reconstruct", "f", "--calib", "c"]])
+def test_every_command_takes_the_decoders_of_the_method_table(command, capsys):
+    """One table of decoder names (slrecon.decode.DECODE_METHODS) gives every command's --method
+    choices, passed on as they are (no command translates them)."""
+    for method in DECODE_METHODS:
+        assert build_parser().parse_args([*command, "--out", "o", "--method", method]).method == method
+    with pytest.raises(SystemExit) as exit_:
+        build_parser().parse_args([*command, "--out", "o", "--method", "watershed"])  # a segmentation, not a decoder
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert "--method: invalid choice" in err and "watershed" in err and all(m in err for m in DECODE_METHODS)
+
+
+def test_decode_without_figure_imports_no_plotting_library(frames, tmp_path):
+    """``--no-figure`` (issue 20): matplotlib and skimage are imported only to draw decode.png."""
+    code = ("import sys\n"
+            "from slrecon.cli import main\n"
+            f"code = main(['decode', {str(frames['rgb'])!r}, '--method', 'fast', '--no-figure', '--out', "
+            f"{str(tmp_path / 'o')!r}])\n"
+            "print(code, sorted({m.split('.')[0] for m in sys.modules} & {'matplotlib', 'skimage'}))\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.splitlines()[-1] == "0 []"
+    assert sorted(p.name for p in (tmp_path / "o").iterdir()) == ["decode.json", "spots.csv"]
 
 
 def test_module_entry_point(frames, tmp_path):

@@ -183,7 +183,7 @@ def test_reconstruct_frame_with_the_decoder(frame):
     path, cal = frame
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        rec, faces, summary = reconstruct_frame(path, cal, method="watershed")
+        rec, faces, summary = reconstruct_frame(path, cal, method="fast")
     # the decoder identifies ~94 % of the 127 spots with precision 1 (not the spectrum's ends); the
     # points are good to the centroid error of 3 px spots at 320 x 240 (~0.1 px: ~0.01-0.03 mm)
     assert summary["decode"]["metrics"]["pre_i"] == 1.0 and rec.n_points >= 110

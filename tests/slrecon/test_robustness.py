@@ -22,7 +22,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from slrecon.decode import DecodeError, decode_image
+from slrecon.decode import DECODE_METHODS, DecodeError, decode_image
 from slio.filters import FilterSet
 from slrecon.geometry import Calibration
 from slrecon.preprocess import check_image, colour_vectors, remove_specular, smooth, spectral_angle
@@ -34,7 +34,6 @@ from slrecon.synthetic_pattern import probe_calibration, spots_on_plane
 ROBUST = settings(max_examples=150, deadline=None, derandomize=True, database=None,
                   suppress_health_check=[HealthCheck.too_slow])
 KINDS = ("random", "dark", "saturated", "single_spot", "spot_free", "spots", "probe")
-METHODS = ("ncut", "fast", "ncut_components")
 FULL_SCALE = {"float32": 1.0, "float64": 1.0, "uint16": 60000.0}
 
 
@@ -143,7 +142,7 @@ def _decode(image, method="fast", **kwargs):
 
 
 @ROBUST
-@given(images(), st.sampled_from(METHODS), st.booleans())
+@given(images(), st.sampled_from(tuple(DECODE_METHODS)), st.booleans())
 def test_decode_image_never_crashes(case, method, specular):
     image = case.image
     res, caught = _decode(image, method, specular=specular)
@@ -165,7 +164,7 @@ def test_decode_image_never_crashes(case, method, specular):
 
 
 @ROBUST
-@given(images(kinds=("single_spot",), non_finite=False, min_channels=3), st.sampled_from(METHODS))
+@given(images(kinds=("single_spot",), non_finite=False, min_channels=3), st.sampled_from(tuple(DECODE_METHODS)))
 def test_one_spot_is_found_once(case, method):
     image, centre = case.built
     res, _ = _decode(image, method)
@@ -174,7 +173,7 @@ def test_one_spot_is_found_once(case, method):
 
 
 @ROBUST
-@given(images(kinds=("dark", "saturated", "spot_free"), non_finite=False), st.sampled_from(METHODS))
+@given(images(kinds=("dark", "saturated", "spot_free"), non_finite=False), st.sampled_from(tuple(DECODE_METHODS)))
 def test_no_spots_in_a_spot_free_image(case, method):
     res, _ = _decode(case.image, method)
     assert res.n_spots == 0 and res.info["segment_warnings"]
@@ -217,7 +216,7 @@ def test_preprocessing_never_crashes(case):
 # --- invalid input: a clear error -------------------------------------------------------------------
 
 @ROBUST
-@given(st.integers(1, 16), st.integers(1, 16), st.sampled_from(METHODS))
+@given(st.integers(1, 16), st.integers(1, 16), st.sampled_from(tuple(DECODE_METHODS)))
 def test_channel_count_must_match_the_filter_set(c_image, c_filters, method):
     image = np.zeros((24, 32, c_image), np.float32)
     filters, ref = _setup(c_filters)
@@ -289,7 +288,7 @@ def test_a_single_channel_spot_survives_specular_removal():
 
 # --- defects found here, fixed: regression tests ------------------------------------------------------------
 
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("method", tuple(DECODE_METHODS))
 def test_dead_pixels_in_a_saturated_image_make_no_spots(method):
     # Was: the noise estimate of a flat bright image is 0, so every plateau between dead pixels was a
     # maximum (55 "spots") and the normalized cut spent minutes on one 690-node block with K = 104.
