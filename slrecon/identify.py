@@ -1,5 +1,8 @@
 """Spot identification: which fibre made each detected spot (paper Section 2.4, steps 1-5).
 
+One concept (hence one module of this size): the identification, with the geometric tools only it
+uses (Delaunay neighbourhoods, stack alignment, 2-D local registration).
+
 Inputs: the detected spots (centroids (N, 2) px, unit colour vectors (N, C), optionally each
 colour's angular uncertainty) and a ``ReferencePattern`` (each fibre's reference-plane position,
 colour and ray). Steps, as the paper's, with the calibration used as a constraint throughout:
@@ -51,6 +54,11 @@ colour and ray). Steps, as the paper's, with the calibration used as a constrain
    ``reject_pos_residual`` spacings (worst first, repeated). Removed spots are then offered to
    propagation once more, without the fibre they were rejected from.
 
+``Identifier`` holds one identification in progress and has the steps as methods (construction:
+steps 0-1; ``compare_colour_stacks``, ``find_seeds``: 2-3; ``propagate`` with
+``predict_positions``: 4; ``resolve_splits``: 4b; ``reject_against_calibration`` with
+``leave_one_out_residuals``: 5); ``identify`` runs them in this order.
+
 Output: ``Identification`` with ``fibre`` (N,) (index into the reference/calibration rays, -1: not
 identified), ``fibre_id`` (the reference's ids) and ``confidence`` (N,) in [0, 1] (0 when not
 identified): the softmax share at acceptance, i.e. the probability of the chosen fibre among the
@@ -70,8 +78,9 @@ from slrecon.geometry import DEFAULT_Z_RANGE_MM
 from slrecon.preprocess import colour_vectors
 from slrecon.reference import ReferencePattern
 
-__all__ = ["IdentifyOptions", "Identification", "identify", "delaunay_neighbours", "neighbour_stacks",
-           "epipolar_candidates", "stack_costs", "reject_epipolar", "reject_inconsistent", "STAGES"]
+__all__ = ["IdentifyOptions", "Identification", "Identifier", "identify", "delaunay_neighbours", "neighbour_stacks",
+           "epipolar_candidates", "stack_costs", "fit_registration", "apply_registration", "reject_epipolar",
+           "reject_inconsistent", "STAGES"]
 
 #: stage codes of ``Identification.stage``
 STAGES = {0: "none", 1: "seed", 2: "propagated"}
@@ -277,15 +286,15 @@ def _spreads_in_2d(sv0, sv1):
     return (sv1 >= _SPREAD_RATIO * sv0) & (sv1 >= _SPREAD_MIN)
 
 
-def _fit_transform(src, dst, *, affine: bool = True) -> tuple[np.ndarray | None, int]:
-    """Least-squares map of the points src (k, 2) onto dst (k, 2): (T (2, 3), kind).
+def fit_registration(src, dst, *, affine: bool = True) -> tuple[np.ndarray | None, int]:
+    """Least-squares map of the points src (k, 2) onto dst (k, 2) (px): (T (2, 3), kind), dst ~ T [src 1].
 
     kind 0: affine, when ``affine``, k >= 3 and the centred sources spread in 2-D (``_spreads_in_2d``:
     a thinner spread cannot fix the second axis);
     kind 1: a similarity dst ~ s R src + t (k >= 2, the sources not all at one point);
     (None, 2) otherwise. Both from the centred sums a^T a and a^T b (2 x 2 each), the normal
-    equations ``_loo_residuals_image`` solves for all spots at once (equal to a general least-squares
-    solver's answer to rounding, at a fraction of its cost for a handful of points).
+    equations ``Identifier.leave_one_out_residuals`` solves for all spots at once (equal to a general
+    least-squares solver's answer to rounding, at a fraction of its cost for a handful of points).
     """
     ms, md = src.mean(axis=0), dst.mean(axis=0)
     a, b = src - ms, dst - md
@@ -305,70 +314,135 @@ def _fit_transform(src, dst, *, affine: bool = True) -> tuple[np.ndarray | None,
     return np.array([[c, -s, du - c * mu + s * mv], [s, c, dv - s * mu - c * mv]]), 1
 
 
-def _apply(T, pts):
+def apply_registration(T, pts):
+    """The points pts (k, 2) mapped by T (2, 3) (``fit_registration``): (k, 2)."""
     return pts @ T[:, :2].T + T[:, 2]
 
 
-class _State:
-    """Mutable identification state shared by the steps."""
+class Identifier:
+    """One identification in progress: the spots, the reference and the fibre given to each spot so
+    far, with the paper's steps as methods (module docstring; ``identify`` runs them in order).
 
-    def __init__(self, uv, colours, sigma, ref: ReferencePattern, opts: IdentifyOptions):
-        self.uv, self.col, self.sigma, self.ref, self.o = uv, colours, sigma, ref, opts
-        self.N, self.F = len(uv), ref.n_fibres
-        self.ref_uv = ref.uv_px
-        self.ref_col = ref.colour
-        if self.N:
-            self.epi, self.depth = ref.calibration.epipolar_distance(uv, z_range_mm=opts.z_range_mm, return_depth=True)
+    Built from the detected spots (``identify``'s uv, colours, colour_sigma) and the reference; the
+    construction does step 0 (``epipolar_distance_px``, ``candidates``, ``colour_cost``) and step 1
+    (``neighbours``, ``reference_neighbours``, ``spacing_px``). Then ``find_seeds`` (steps 2-3),
+    ``propagate`` (step 4), ``resolve_splits`` (step 4b) and ``reject_against_calibration`` (step 5)
+    change ``fibre`` / ``confidence`` / ``stage``; ``identification()`` is the result.
+
+    Attributes (N spots, F fibres = the reference's rays, C channels):
+
+    options : IdentifyOptions. reference : ReferencePattern. n_spots, n_fibres : N, F.
+    uv_px : (N, 2) spot centroids (u, v) px. colours : (N, C) unit colour vectors.
+    colour_sigma_rad : (N,) each colour's angular uncertainty, rad (the options' colour floor added
+    in quadrature). reference_uv_px : (F, 2) the fibres' reference-plane positions px.
+    reference_colours : (F, C) their unit colour vectors.
+    epipolar_distance_px : (N, F) distance of each spot to each fibre's epipolar curve, px.
+    epipolar_depth_mm : (N, F) the depth (camera z, mm) at the curve's closest point.
+    candidates : (N, F) bool, distance <= ``epipolar_tol_px`` and the fibre valid in the reference.
+    colour_cost : (N, F) (spectral angle / colour_sigma_rad)^2, inf where not a candidate.
+    px_per_inverse_depth : image shift along an epipolar line per unit of inverse depth, px mm.
+    neighbours, reference_neighbours : N (F) int64 arrays, each point's Delaunay neighbours, clockwise.
+    spacing_px : (N,) each spot's median distance to its neighbours, px (the median over all spots
+    where it has none): the unit of the registration residuals ("spacings").
+    fibre : (N,) int64 the fibre (ray index) given to each spot, -1: none. spot_of_fibre : (F,)
+    int64 the spot holding each fibre, -1: none. confidence : (N,) float64 in [0, 1] (0: none).
+    stage : (N,) int8 (STAGES). rejected_pairs : {(spot, fibre)} removed by step 5, never offered again.
+    """
+
+    def __init__(self, uv_px, colours, reference: ReferencePattern, *, colour_sigma=None,
+                 options: IdentifyOptions | None = None):
+        opts = options or IdentifyOptions()
+        uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
+        col = np.asarray(colours, dtype=np.float64)
+        col = colour_vectors(col.reshape(len(uv), col.shape[-1] if col.ndim else 0))
+        if col.shape[1] != reference.n_channels:
+            raise ValueError(f"identify: colours have {col.shape[1]} channels, the reference {reference.n_channels}")
+        sig = np.zeros(len(uv)) if colour_sigma is None else np.asarray(colour_sigma, dtype=np.float64).reshape(len(uv))
+        self.options, self.reference = opts, reference
+        self.uv_px, self.colours = uv, col
+        self.colour_sigma_rad = np.hypot(np.nan_to_num(sig, nan=0.0), opts.colour_floor_rad)
+        self.n_spots, self.n_fibres = len(uv), reference.n_fibres
+        self.reference_uv_px = reference.uv_px
+        self.reference_colours = reference.colour
+        # step 0: the epipolar candidates
+        if self.n_spots:
+            self.epipolar_distance_px, self.epipolar_depth_mm = reference.calibration.epipolar_distance(
+                uv, z_range_mm=opts.z_range_mm, return_depth=True)
         else:
-            self.epi = self.depth = np.zeros((0, ref.n_fibres))
-        self.cand = (self.epi <= opts.epipolar_tol_px) & ref.valid[None, :]
-        # image shift along an epipolar line per unit of inverse depth, px mm (fx x baseline)
-        c = ref.calibration.projector_centre_mm
-        self.px_per_inverse_depth = float(ref.calibration.K[0, 0] * max(np.hypot(c[0], c[1]), 1e-9))
-        self.nbrs = delaunay_neighbours(uv, max_edge_factor=opts.max_edge_factor)
-        self.ref_nbrs = _reference_neighbours(ref, opts.max_edge_factor)
-        self.spacing = _neighbour_spacing(uv, self.nbrs)
-        good = np.isfinite(self.spacing)
-        fallback = float(np.median(self.spacing[good])) if good.any() else 1.0
-        self.spacing = np.where(good, self.spacing, fallback)
-        self.fibre = np.full(self.N, -1, dtype=np.int64)
-        self.spot = np.full(self.F, -1, dtype=np.int64)
-        self.conf = np.zeros(self.N)
-        self.stage = np.zeros(self.N, dtype=np.int8)
-        self.banned: set[tuple[int, int]] = set()
-        self.colour_cost = self._colour_cost_matrix()
+            self.epipolar_distance_px = self.epipolar_depth_mm = np.zeros((0, reference.n_fibres))
+        self.candidates = (self.epipolar_distance_px <= opts.epipolar_tol_px) & reference.valid[None, :]
+        c = reference.calibration.projector_centre_mm  # fx x baseline
+        self.px_per_inverse_depth = float(reference.calibration.K[0, 0] * max(np.hypot(c[0], c[1]), 1e-9))
+        # step 1: the Delaunay neighbourhoods
+        self.neighbours = delaunay_neighbours(uv, max_edge_factor=opts.max_edge_factor)
+        self.reference_neighbours = _reference_neighbours(reference, opts.max_edge_factor)
+        spacing = _neighbour_spacing(uv, self.neighbours)
+        good = np.isfinite(spacing)
+        fallback = float(np.median(spacing[good])) if good.any() else 1.0
+        self.spacing_px = np.where(good, spacing, fallback)
+        self.fibre = np.full(self.n_spots, -1, dtype=np.int64)
+        self.spot_of_fibre = np.full(self.n_fibres, -1, dtype=np.int64)
+        self.confidence = np.zeros(self.n_spots)
+        self.stage = np.zeros(self.n_spots, dtype=np.int8)
+        self.rejected_pairs: set[tuple[int, int]] = set()
+        self.colour_cost = self._colour_costs()
 
-    def _colour_cost_matrix(self):
+    def _colour_costs(self):
         """(N, F) (theta / sigma)^2 for every spot and fibre (inf where not an epipolar candidate)."""
-        if self.N == 0:
-            return np.zeros((0, self.F))
+        if self.n_spots == 0:
+            return np.zeros((0, self.n_fibres))
         # the spectral angle 2 atan2(|a - b|, |a + b|) of unit vectors, with |a -+ b|^2 = 2 -+ 2 a.b from
         # one matrix product (an error <= 1e-8 rad near 0 from the rounding of a.b: 1e-6 of the 0.01 rad
         # colour floor); a black spot (zero vector) gets pi / 2, as eq. 1 defines it (a fibre without a
         # colour is never a candidate)
-        dot = np.clip(self.col @ self.ref_col.T, -1.0, 1.0)
+        dot = np.clip(self.colours @ self.reference_colours.T, -1.0, 1.0)
         theta = 2.0 * np.arctan2(np.sqrt(2.0 - 2.0 * dot), np.sqrt(2.0 + 2.0 * dot))
-        cost = (theta / self.sigma[:, None]) ** 2
-        return np.where(self.cand, cost, np.inf)
+        cost = (theta / self.colour_sigma_rad[:, None]) ** 2
+        return np.where(self.candidates, cost, np.inf)
 
-    def assign(self, s, f, conf, stage):
-        self.fibre[s], self.spot[f], self.conf[s], self.stage[s] = f, s, conf, stage
+    def assign(self, s: int, f: int, confidence: float, stage: int) -> None:
+        """Give spot s fibre f (a ray index) with this confidence and stage (STAGES)."""
+        self.fibre[s], self.spot_of_fibre[f], self.confidence[s], self.stage[s] = f, s, confidence, stage
 
-    def unassign(self, s):
+    def unassign(self, s: int) -> None:
+        """Take spot s's fibre away (if it has one)."""
         f = self.fibre[s]
         if f >= 0:
-            self.spot[f] = -1
-        self.fibre[s], self.conf[s], self.stage[s] = -1, 0.0, 0
+            self.spot_of_fibre[f] = -1
+        self.fibre[s], self.confidence[s], self.stage[s] = -1, 0.0, 0
+
+    def identification(self) -> Identification:
+        """The result so far (copies of the arrays, fibre ids from the reference)."""
+        fibre_id = np.where(self.fibre >= 0, self.reference.fibre_id[np.maximum(self.fibre, 0)], -1)
+        return Identification(fibre=self.fibre.copy(), fibre_id=fibre_id, confidence=self.confidence.copy(),
+                              stage=self.stage.copy(), neighbours=self.neighbours,
+                              reference_neighbours=self.reference_neighbours, epipolar_px=self.epipolar_distance_px)
+
+    # --- step 2 ---
+    def compare_colour_stacks(self, spots, fibres) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Step 2 for P (spot, fibre) pairs, spots (P,) and fibres (P,) indices: the clockwise stack of
+        the spot's neighbours' colours against that of the fibre's reference neighbours, aligned over
+        every cyclic shift (``stack_costs``; a neighbour pair costs its ``colour_cost``, so inf off the
+        epipolar candidates, capped at ``stack_cap``). Returns ((P,) stack cost, (P,) neighbours matched
+        below the cap, (P,) colour vectors compared: 1 + the longer stack)."""
+        M = max(max((len(n) for n in self.neighbours), default=0),
+                max((len(n) for n in self.reference_neighbours), default=0), 1)
+        a = _padded(self.neighbours, M)[spots]
+        b = _padded(self.reference_neighbours, M)[fibres]
+        cost, support = stack_costs(a, b, self.colour_cost, cap=self.options.stack_cap)
+        return cost, support, 1 + np.maximum((a >= 0).sum(1), (b >= 0).sum(1))
 
     # --- step 3 ---
-    def seeds(self) -> int:
-        o = self.o
+    def find_seeds(self) -> int:
+        """Step 3: the unique initial matches among the free spots and fibres (module docstring),
+        assigned with stage 1. Returns how many."""
+        o = self.options
         free_s = np.flatnonzero(self.fibre < 0)
         if free_s.size == 0:
             return 0
         cc = self.colour_cost[free_s].copy()
-        cc[:, self.spot >= 0] = np.inf
-        for s, f in self.banned:
+        cc[:, self.spot_of_fibre >= 0] = np.inf
+        for s, f in self.rejected_pairs:
             where = np.flatnonzero(free_s == s)
             if where.size:
                 cc[where[0], f] = np.inf
@@ -376,12 +450,8 @@ class _State:
         if rows.size == 0:
             return 0
         spots = free_s[rows]
-        M = max(max((len(n) for n in self.nbrs), default=0), max((len(n) for n in self.ref_nbrs), default=0), 1)
-        a = _padded(self.nbrs, M)[spots]
-        b = _padded(self.ref_nbrs, M)[fibres]
-        st_cost, support = stack_costs(a, b, self.colour_cost, cap=o.stack_cap)  # inf off the epipolar candidates
-        total = cc[rows, fibres] + st_cost
-        n_vec = 1 + np.maximum((a >= 0).sum(1), (b >= 0).sum(1))
+        stack_cost, support, n_vec = self.compare_colour_stacks(spots, fibres)
+        total = cc[rows, fibres] + stack_cost
         # softmax share per spot over its candidates + none (groups of pairs with one spot, sorted)
         order = np.argsort(spots, kind="stable")
         start = np.flatnonzero(np.r_[True, np.diff(spots[order]) != 0])
@@ -402,7 +472,7 @@ class _State:
         added = 0
         for r in np.flatnonzero(ok)[np.argsort(-conf[ok], kind="stable")]:
             s, f = spots[r], fibres[r]
-            if best_for_fibre[f] != r or self.fibre[s] >= 0 or self.spot[f] >= 0:
+            if best_for_fibre[f] != r or self.fibre[s] >= 0 or self.spot_of_fibre[f] >= 0:
                 continue
             self.assign(s, f, float(conf[r]), 1)
             added += 1
@@ -412,79 +482,85 @@ class _State:
 
     # --- step 4 ---
     def _global_similarity(self):
+        """(2, 3) the similarity (``fit_registration``) of all identified spots' reference positions
+        onto their image positions; None with fewer than 2."""
         s = np.flatnonzero(self.fibre >= 0)
         if len(s) < 2:
             return None
-        return _fit_transform(self.ref_uv[self.fibre[s]], self.uv[s], affine=False)[0]
+        return fit_registration(self.reference_uv_px[self.fibre[s]], self.uv_px[s], affine=False)[0]
 
-    def _support(self, s):
+    def _registration_support(self, s):
         """Identified spots to register s against: its identified Delaunay neighbours when there are
         at least 2 of them (one surface, most likely), else those plus the identified neighbours of
         its neighbours; nearest first, at most 8. Returns (indices, number of first-ring ones)."""
-        nb = self.nbrs[s]
+        nb = self.neighbours[s]
         first = nb[(self.fibre[nb] >= 0) & (nb != s)]
         if len(first) < 2 and len(nb):
-            second = np.concatenate([self.nbrs[n] for n in nb.tolist()])
+            second = np.concatenate([self.neighbours[n] for n in nb.tolist()])
             ring = np.unique(np.concatenate([first, second[(second != s) & (self.fibre[second] >= 0)]]))
         else:
             ring = np.sort(first)  # (a neighbour list holds each neighbour once)
         if ring.size:
-            d = self.uv[ring] - self.uv[s]
-            ring = ring[np.argsort(np.sqrt(np.add.reduce(d * d, axis=1)), kind="stable")[:8]]  # np.linalg.norm's sum
+            d = self.uv_px[ring] - self.uv_px[s]
+            distance = np.sqrt(np.add.reduce(d * d, axis=1))  # np.linalg.norm's sum, without its overhead
+            ring = ring[np.argsort(distance, kind="stable")[:8]]
         return ring, len(first)
 
-    def predict(self, s, cand, gsim=None):
-        """Predicted image positions (k, 2) of the candidate fibres ``cand`` for spot s from the
-        identified spots around it, and the prediction's sigma (spacings); (None, None) if none."""
-        ring, _ = self._support(s)
+    def predict_positions(self, s, cand, gsim=None):
+        """Step 4's local registration: the image positions (k, 2) px that the identified spots around
+        spot s predict for the candidate fibres ``cand`` (k,) (``options.registration``: "image" or
+        "depth", module docstring), and the prediction's sigma (spacings); (None, None) if there is no
+        support. gsim : ``_global_similarity()``, for a support of one point."""
+        ring, _ = self._registration_support(s)
         if ring.size == 0:
             return None, None
-        ps = self.o.pos_sigma
-        if self.o.registration == "image":
-            src, dst = self.ref_uv[self.fibre[ring]], self.uv[ring]
-            T, kind = _fit_transform(src, dst)
+        ps = self.options.pos_sigma
+        if self.options.registration == "image":
+            src, dst = self.reference_uv_px[self.fibre[ring]], self.uv_px[ring]
+            T, kind = fit_registration(src, dst)
             if T is None:  # one support point (or all at one): the global similarity's rotation and scale
                 if gsim is None:
                     return None, None
                 A = gsim[:, :2]
                 T = np.column_stack([A, dst[0] - A @ src[0]])
-            return _apply(T, self.ref_uv[cand]), ps[kind]
+            return apply_registration(T, self.reference_uv_px[cand]), ps[kind]
         # "depth": inverse depth of the identified spots, a plane in (u, v) (a planar patch) or their median
-        w = 1.0 / self.depth[ring, self.fibre[ring]]
+        w = 1.0 / self.epipolar_depth_mm[ring, self.fibre[ring]]
         ok = np.isfinite(w)
         ring, w = ring[ok], w[ok]
         if ring.size == 0:
             return None, None
         w_pred, sig = float(np.median(w)), (ps[1] if len(ring) >= 2 else ps[2])
         if len(ring) >= 3:
-            X = np.column_stack([self.uv[ring] - self.uv[s], np.ones(len(ring))])
+            X = np.column_stack([self.uv_px[ring] - self.uv_px[s], np.ones(len(ring))])
             sv = np.linalg.svd(X[:, :2] - X[:, :2].mean(axis=0), compute_uv=False)
             if _spreads_in_2d(sv[0], sv[1]):
                 coef, *_ = np.linalg.lstsq(X, w, rcond=None)
                 rms_px = np.sqrt(np.mean((X @ coef - w) ** 2)) * self.px_per_inverse_depth
-                if rms_px <= 0.15 * self.spacing[s]:  # the neighbours lie on one planar patch
+                if rms_px <= 0.15 * self.spacing_px[s]:  # the neighbours lie on one planar patch
                     w_pred, sig = float(coef[2]), ps[0]
         if not w_pred > 0:
             return None, None
-        pts = self.ref.calibration.ray_points_at_depth([1.0 / w_pred], cand)[:, 0, :]
-        return self.ref.calibration.project(pts), sig
+        pts = self.reference.calibration.ray_points_at_depth([1.0 / w_pred], cand)[:, 0, :]
+        return self.reference.calibration.project(pts), sig
 
-    def evaluate(self, s, gsim):
-        """(confidence, fibre, residual, colour cost) of the best candidate for spot s, or None."""
-        cand = np.flatnonzero(self.cand[s] & (self.spot < 0))
-        if self.banned:
-            cand = np.array([f for f in cand if (s, f) not in self.banned], dtype=np.int64)
+    def _best_candidate(self, s, gsim):
+        """(confidence, fibre, residual (spacings), colour cost) of the best free candidate fibre for
+        spot s by its predicted position and colour, or None."""
+        cand = np.flatnonzero(self.candidates[s] & (self.spot_of_fibre < 0))
+        if self.rejected_pairs:
+            cand = np.array([f for f in cand if (s, f) not in self.rejected_pairs], dtype=np.int64)
         if cand.size == 0:
             return None
-        pred, psig = self.predict(s, cand, gsim)
+        pred, psig = self.predict_positions(s, cand, gsim)
         if pred is None:
             return None
-        d = pred - self.uv[s]
-        r = np.sqrt(np.add.reduce(d * d, axis=1)) / self.spacing[s]  # np.linalg.norm's sum, without its overhead
+        d = pred - self.uv_px[s]
+        r = np.sqrt(np.add.reduce(d * d, axis=1)) / self.spacing_px[s]  # np.linalg.norm's sum, without overhead
         r = np.where(np.isfinite(r), r, np.inf)
         ccost = self.colour_cost[s, cand]
         cost = (r / psig) ** 2 + ccost
-        none = 2 * self.o.none_cost
+        none = 2 * self.options.none_cost
         k = int(np.argmin(cost))
         m = min(float(cost[k]), none)
         w = np.exp(-0.5 * (cost - m))
@@ -492,31 +568,33 @@ class _State:
         return share, int(cand[k]), float(r[k]), float(ccost[k])
 
     def propagate(self) -> int:
-        o = self.o
+        """Step 4: best-first propagation from the identified spots by local registration (module
+        docstring), assigned with stage 2. Returns how many spots it identified."""
+        o = self.options
         heap: list = []
-        version = np.zeros(self.N, dtype=np.int64)
+        version = np.zeros(self.n_spots, dtype=np.int64)
         gsim = self._global_similarity()
 
         def push(s):
             if self.fibre[s] >= 0:
                 return
-            if not any(self.fibre[n] >= 0 for n in self.nbrs[s]):
+            if not any(self.fibre[n] >= 0 for n in self.neighbours[s]):
                 return
-            res = self.evaluate(s, gsim)
+            res = self._best_candidate(s, gsim)
             version[s] += 1
             if res is None:
                 return
             conf, f, r, ccost = res
             heapq.heappush(heap, (-conf, int(s), int(version[s]), f, r, ccost))
 
-        for s in range(self.N):
+        for s in range(self.n_spots):
             push(s)
         added = 0
         while heap:
             negc, s, ver, f, r, ccost = heapq.heappop(heap)
             if ver != version[s] or self.fibre[s] >= 0:
                 continue
-            if self.spot[f] >= 0:  # taken meanwhile: re-evaluate
+            if self.spot_of_fibre[f] >= 0:  # taken meanwhile: re-evaluate
                 push(s)
                 continue
             if -negc < o.prop_min_confidence or r > o.max_pos_residual or ccost > o.max_colour_sigma**2:
@@ -525,92 +603,12 @@ class _State:
             added += 1
             if added % 16 == 0:
                 gsim = self._global_similarity()
-            for n in self.nbrs[s]:
+            for n in self.neighbours[s]:
                 push(n)
-                for m in self.nbrs[n]:
+                for m in self.neighbours[n]:
                     if m != s:
                         push(m)
         return added
-
-    # --- step 5 ---
-    def loo_residuals(self):
-        """(N,) leave-one-out registration residual (spacings) of each identified spot: its distance
-        to its own fibre's position predicted from its identified neighbours without it (NaN: fewer
-        than 2 identified Delaunay neighbours)."""
-        if self.o.registration == "image":
-            return self._loo_residuals_image()
-        res = np.full(self.N, np.nan)
-        gsim = self._global_similarity()
-        for s in np.flatnonzero(self.fibre >= 0):
-            ring, n_first = self._support(s)
-            if n_first < 2:
-                continue
-            pred, _ = self.predict(s, np.array([self.fibre[s]]), gsim)
-            if pred is None:
-                continue
-            res[s] = np.linalg.norm(pred[0] - self.uv[s]) / self.spacing[s]
-        return res
-
-    def _loo_residuals_image(self):
-        """``loo_residuals`` for registration="image", all spots at once: the same support (the
-        identified Delaunay neighbours, nearest 8), the affine fit where >= 3 of them spread in 2-D,
-        else the similarity; least squares by normal equations (equal to ``predict``'s to rounding)."""
-        res = np.full(self.N, np.nan)
-        ident = self.fibre >= 0
-        spots = np.flatnonzero(ident)
-        if spots.size == 0:
-            return res
-        M = max(len(n) for n in self.nbrs) if self.nbrs else 0
-        nb = _padded(self.nbrs, max(M, 1))[spots]                    # (S, M)
-        ok = nb >= 0
-        ok[ok] = ident[nb[ok]]                                       # identified neighbours only
-        n_first = ok.sum(axis=1)
-        use = n_first >= 2
-        spots, nb, ok = spots[use], nb[use], ok[use]
-        if spots.size == 0:
-            return res
-        # the nearest 8 identified neighbours (ties: the lower index first, as _support)
-        by_index = np.argsort(np.where(ok, nb, self.N), axis=1, kind="stable")
-        nb, ok = np.take_along_axis(nb, by_index, axis=1), np.take_along_axis(ok, by_index, axis=1)
-        dist = np.where(ok, np.linalg.norm(self.uv[np.maximum(nb, 0)] - self.uv[spots, None], axis=2), np.inf)
-        order = np.argsort(dist, axis=1, kind="stable")[:, :8]
-        nb = np.take_along_axis(nb, order, axis=1)
-        ok = np.take_along_axis(ok, order, axis=1)
-        k = ok.sum(axis=1)
-        w = ok.astype(np.float64)
-        src = np.where(ok[..., None], self.ref_uv[self.fibre[np.maximum(nb, 0)]], 0.0)  # (S, 8, 2)
-        dst = np.where(ok[..., None], self.uv[np.maximum(nb, 0)], 0.0)
-        target = self.ref_uv[self.fibre[spots]]                      # (S, 2) the spot's own fibre
-        ms = src.sum(axis=1) / k[:, None]
-        md = dst.sum(axis=1) / k[:, None]
-        a = (src - ms[:, None]) * w[..., None]
-        b = (dst - md[:, None]) * w[..., None]
-        # affine where >= 3 points spread in 2-D (singular values of the centred source, as _fit_transform)
-        cov = np.einsum("sni,snj->sij", a, a)
-        affine = (k >= 3) & _spreads_in_2d(*_singular_values_2d(cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 1]))
-        pred = np.full((len(spots), 2), np.nan)
-        if affine.any():
-            A = cov[affine]
-            rhs = np.einsum("sni,snj->sij", a[affine], b[affine])    # (S, 2, 2): a^T b
-            lin = np.linalg.solve(A, rhs)                            # dst - md = (src - ms) @ lin
-            pred[affine] = md[affine] + np.einsum("si,sij->sj", target[affine] - ms[affine], lin)
-        var = np.einsum("sni,sni->s", a, a)
-        sim = ~affine & (var > 1e-12)
-        if sim.any():
-            sxx = np.einsum("sn,sn->s", a[sim, :, 0], b[sim, :, 0]) + np.einsum("sn,sn->s", a[sim, :, 1], b[sim, :, 1])
-            sxy = np.einsum("sn,sn->s", a[sim, :, 0], b[sim, :, 1]) - np.einsum("sn,sn->s", a[sim, :, 1], b[sim, :, 0])
-            c, s_ = sxx / var[sim], sxy / var[sim]
-            t = target[sim] - ms[sim]
-            pred[sim] = md[sim] + np.stack([c * t[:, 0] - s_ * t[:, 1], s_ * t[:, 0] + c * t[:, 1]], axis=1)
-        degenerate = ~affine & ~sim  # all sources at one point: the global similarity, as predict
-        gsim = self._global_similarity() if degenerate.any() else None
-        if gsim is not None:
-            A = gsim[:, :2]
-            first = np.take_along_axis(src, np.argmax(ok, axis=1)[:, None, None], axis=1)[:, 0]
-            firstd = np.take_along_axis(dst, np.argmax(ok, axis=1)[:, None, None], axis=1)[:, 0]
-            pred[degenerate] = (target[degenerate] - first[degenerate]) @ A.T + firstd[degenerate]
-        res[spots] = np.linalg.norm(pred - self.uv[spots], axis=1) / self.spacing[spots]
-        return res
 
     # --- step 4b ---
     def resolve_splits(self, intensity) -> int:
@@ -629,9 +627,9 @@ class _State:
         # free spot, which stops being free; the identified spots' fibres and the free list are
         # otherwise fixed, so only "still free" changes as the identified spots are taken in order
         cc = self.colour_cost[free][:, self.fibre[ident]]
-        dist = np.linalg.norm(self.uv[free][:, None, :] - self.uv[ident][None, :, :], axis=2)
-        allowed = np.isfinite(cc) & (cc <= self.o.max_colour_sigma**2) & (cc <= best_col[:, None]) \
-            & (dist <= self.o.split_max_spacings * self.spacing[ident][None, :]) \
+        dist = np.linalg.norm(self.uv_px[free][:, None, :] - self.uv_px[ident][None, :, :], axis=2)
+        allowed = np.isfinite(cc) & (cc <= self.options.max_colour_sigma**2) & (cc <= best_col[:, None]) \
+            & (dist <= self.options.split_max_spacings * self.spacing_px[ident][None, :]) \
             & (intensity[free][:, None] > intensity[ident][None, :])
         for j in np.flatnonzero(allowed.any(axis=0)):
             s, f = ident[j], self.fibre[ident[j]]
@@ -639,27 +637,113 @@ class _State:
             if not ok.any():
                 continue
             s2 = int(free[ok][np.argmax(intensity[free][ok])])
-            conf, stage = self.conf[s], self.stage[s]
+            conf, stage = self.confidence[s], self.stage[s]
             self.unassign(s)
             self.assign(s2, f, conf, stage)
             moved += 1
         return moved
 
-    def reject(self) -> list[int]:
+    # --- step 5 ---
+    def leave_one_out_residuals(self):
+        """(N,) leave-one-out registration residual (spacings) of each identified spot: its distance
+        to its own fibre's position predicted from its identified neighbours without it (NaN: fewer
+        than 2 identified Delaunay neighbours)."""
+        if self.options.registration == "image":
+            return self._leave_one_out_residuals_image()
+        res = np.full(self.n_spots, np.nan)
+        gsim = self._global_similarity()
+        for s in np.flatnonzero(self.fibre >= 0):
+            ring, n_first = self._registration_support(s)
+            if n_first < 2:
+                continue
+            pred, _ = self.predict_positions(s, np.array([self.fibre[s]]), gsim)
+            if pred is None:
+                continue
+            res[s] = np.linalg.norm(pred[0] - self.uv_px[s]) / self.spacing_px[s]
+        return res
+
+    def _leave_one_out_residuals_image(self):
+        """``leave_one_out_residuals`` for registration="image", all spots at once: the same support
+        (the identified Delaunay neighbours, nearest 8), the affine fit where >= 3 of them spread in
+        2-D, else the similarity; least squares by normal equations (equal to ``predict_positions``'
+        to rounding)."""
+        res = np.full(self.n_spots, np.nan)
+        ident = self.fibre >= 0
+        spots = np.flatnonzero(ident)
+        if spots.size == 0:
+            return res
+        M = max(len(n) for n in self.neighbours) if self.neighbours else 0
+        nb = _padded(self.neighbours, max(M, 1))[spots]              # (S, M)
+        ok = nb >= 0
+        ok[ok] = ident[nb[ok]]                                       # identified neighbours only
+        n_first = ok.sum(axis=1)
+        use = n_first >= 2
+        spots, nb, ok = spots[use], nb[use], ok[use]
+        if spots.size == 0:
+            return res
+        # the nearest 8 identified neighbours (ties: the lower index first, as _registration_support)
+        by_index = np.argsort(np.where(ok, nb, self.n_spots), axis=1, kind="stable")
+        nb, ok = np.take_along_axis(nb, by_index, axis=1), np.take_along_axis(ok, by_index, axis=1)
+        dist = np.where(ok, np.linalg.norm(self.uv_px[np.maximum(nb, 0)] - self.uv_px[spots, None], axis=2),
+                        np.inf)
+        order = np.argsort(dist, axis=1, kind="stable")[:, :8]
+        nb = np.take_along_axis(nb, order, axis=1)
+        ok = np.take_along_axis(ok, order, axis=1)
+        k = ok.sum(axis=1)
+        w = ok.astype(np.float64)
+        src = np.where(ok[..., None], self.reference_uv_px[self.fibre[np.maximum(nb, 0)]], 0.0)  # (S, 8, 2)
+        dst = np.where(ok[..., None], self.uv_px[np.maximum(nb, 0)], 0.0)
+        target = self.reference_uv_px[self.fibre[spots]]             # (S, 2) the spot's own fibre
+        ms = src.sum(axis=1) / k[:, None]
+        md = dst.sum(axis=1) / k[:, None]
+        a = (src - ms[:, None]) * w[..., None]
+        b = (dst - md[:, None]) * w[..., None]
+        # affine where >= 3 points spread in 2-D (singular values of the centred source, as fit_registration)
+        cov = np.einsum("sni,snj->sij", a, a)
+        affine = (k >= 3) & _spreads_in_2d(*_singular_values_2d(cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 1]))
+        pred = np.full((len(spots), 2), np.nan)
+        if affine.any():
+            A = cov[affine]
+            rhs = np.einsum("sni,snj->sij", a[affine], b[affine])    # (S, 2, 2): a^T b
+            lin = np.linalg.solve(A, rhs)                            # dst - md = (src - ms) @ lin
+            pred[affine] = md[affine] + np.einsum("si,sij->sj", target[affine] - ms[affine], lin)
+        var = np.einsum("sni,sni->s", a, a)
+        sim = ~affine & (var > 1e-12)
+        if sim.any():
+            sxx = np.einsum("sn,sn->s", a[sim, :, 0], b[sim, :, 0]) + np.einsum("sn,sn->s", a[sim, :, 1], b[sim, :, 1])
+            sxy = np.einsum("sn,sn->s", a[sim, :, 0], b[sim, :, 1]) - np.einsum("sn,sn->s", a[sim, :, 1], b[sim, :, 0])
+            c, s_ = sxx / var[sim], sxy / var[sim]
+            t = target[sim] - ms[sim]
+            pred[sim] = md[sim] + np.stack([c * t[:, 0] - s_ * t[:, 1], s_ * t[:, 0] + c * t[:, 1]], axis=1)
+        degenerate = ~affine & ~sim  # all sources at one point: the global similarity, as predict_positions
+        gsim = self._global_similarity() if degenerate.any() else None
+        if gsim is not None:
+            A = gsim[:, :2]
+            first = np.take_along_axis(src, np.argmax(ok, axis=1)[:, None, None], axis=1)[:, 0]
+            firstd = np.take_along_axis(dst, np.argmax(ok, axis=1)[:, None, None], axis=1)[:, 0]
+            pred[degenerate] = (target[degenerate] - first[degenerate]) @ A.T + firstd[degenerate]
+        res[spots] = np.linalg.norm(pred - self.uv_px[spots], axis=1) / self.spacing_px[spots]
+        return res
+
+    def reject_against_calibration(self) -> list[int]:
+        """Step 5: unassign every spot farther than ``epipolar_tol_px`` from its fibre's epipolar
+        curve, then, worst first and repeated, every spot whose ``leave_one_out_residuals`` exceeds
+        ``reject_pos_residual`` spacings; each removed pair goes to ``rejected_pairs``. Returns the
+        removed spots."""
         removed = []
         for s in np.flatnonzero(self.fibre >= 0):  # epipolar
-            if self.epi[s, self.fibre[s]] > self.o.epipolar_tol_px:
+            if self.epipolar_distance_px[s, self.fibre[s]] > self.options.epipolar_tol_px:
                 removed.append(int(s))
-                self.banned.add((int(s), int(self.fibre[s])))
+                self.rejected_pairs.add((int(s), int(self.fibre[s])))
                 self.unassign(s)
         while True:
-            res = self.loo_residuals()
-            bad = np.flatnonzero(np.nan_to_num(res, nan=0.0) > self.o.reject_pos_residual)
+            res = self.leave_one_out_residuals()
+            bad = np.flatnonzero(np.nan_to_num(res, nan=0.0) > self.options.reject_pos_residual)
             if bad.size == 0:
                 break
             s = int(bad[np.argmax(res[bad])])
             removed.append(s)
-            self.banned.add((s, int(self.fibre[s])))
+            self.rejected_pairs.add((s, int(self.fibre[s])))
             self.unassign(s)
         return removed
 
@@ -676,29 +760,18 @@ def identify(uv, colours, reference: ReferencePattern, *, colour_sigma=None, int
     opts = options or IdentifyOptions()
     if overrides:
         opts = replace(opts, **overrides)
-    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
-    col = np.asarray(colours, dtype=np.float64)
-    col = colour_vectors(col.reshape(len(uv), col.shape[-1] if col.ndim else 0))
-    if col.shape[1] != reference.n_channels:
-        raise ValueError(f"identify: colours have {col.shape[1]} channels, the reference {reference.n_channels}")
-    sig = np.zeros(len(uv)) if colour_sigma is None else np.asarray(colour_sigma, dtype=np.float64).reshape(len(uv))
-    sig = np.hypot(np.nan_to_num(sig, nan=0.0), opts.colour_floor_rad)
-    st = _State(uv, col, sig, reference, opts)
-    if st.N:
+    idf = Identifier(uv, colours, reference, colour_sigma=colour_sigma, options=opts)  # steps 0 and 1
+    if idf.n_spots:
         for _ in range(opts.max_rounds):
-            new = st.seeds()
-            if new == 0:
+            if idf.find_seeds() == 0:
                 break
-            st.propagate()
+            idf.propagate()
         if intensity is not None and opts.split_spots:
-            st.resolve_splits(np.asarray(intensity, dtype=np.float64).reshape(st.N))
-        removed = st.reject()
-        if removed:
-            st.propagate()
-            st.reject()
-    fid = np.where(st.fibre >= 0, reference.fibre_id[np.maximum(st.fibre, 0)], -1)
-    return Identification(fibre=st.fibre.copy(), fibre_id=fid, confidence=st.conf.copy(), stage=st.stage.copy(),
-                          neighbours=st.nbrs, reference_neighbours=st.ref_nbrs, epipolar_px=st.epi)
+            idf.resolve_splits(np.asarray(intensity, dtype=np.float64).reshape(idf.n_spots))
+        if idf.reject_against_calibration():
+            idf.propagate()
+            idf.reject_against_calibration()
+    return idf.identification()
 
 
 def reject_epipolar(identification: Identification, uv, reference: ReferencePattern, *, tol_px: float = 4.0,
@@ -725,11 +798,12 @@ def reject_inconsistent(identification: Identification, uv, reference: Reference
     opts = options or IdentifyOptions()
     uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
     ident = reject_epipolar(identification, uv, reference, tol_px=opts.epipolar_tol_px, z_range_mm=opts.z_range_mm)
-    st = _State(uv, np.tile(reference.colour[:1], (len(uv), 1)), np.ones(len(uv)), reference, opts)
+    # (the rejection uses positions only: any colour of the right channel count will do)
+    idf = Identifier(uv, np.tile(reference.colour[:1], (len(uv), 1)), reference, options=opts)
     for s in np.flatnonzero(ident.fibre >= 0):
-        st.assign(s, ident.fibre[s], ident.confidence[s], ident.stage[s])
-    st.reject()
-    keep = st.fibre >= 0
-    return replace(ident, fibre=st.fibre.copy(), fibre_id=np.where(keep, ident.fibre_id, -1),
+        idf.assign(s, ident.fibre[s], ident.confidence[s], ident.stage[s])
+    idf.reject_against_calibration()
+    keep = idf.fibre >= 0
+    return replace(ident, fibre=idf.fibre.copy(), fibre_id=np.where(keep, ident.fibre_id, -1),
                    confidence=np.where(keep, ident.confidence, 0.0),
                    stage=np.where(keep, ident.stage, 0).astype(np.int8))

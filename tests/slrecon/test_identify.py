@@ -19,8 +19,8 @@ from slrecon.decode import decode_frame
 from slio.errors import InputError
 from slio.filters import load_filter_set
 from slrecon.geometry import Calibration, CalibrationError
-from slrecon.identify import (Identification, IdentifyOptions, delaunay_neighbours, identify, neighbour_stacks,
-                              reject_epipolar, reject_inconsistent, stack_costs)
+from slrecon.identify import (Identification, Identifier, IdentifyOptions, delaunay_neighbours, fit_registration,
+                              identify, neighbour_stacks, reject_epipolar, reject_inconsistent, stack_costs)
 from slrecon.inputs import FrameFormatError, calibration_from_meta, read_frame
 from slrecon.metrics import countable_fibres, decode_metrics, match_detections, metrics_from_counts
 from slrecon.preprocess import colour_vectors
@@ -113,19 +113,17 @@ def test_stack_costs_find_the_cyclic_shift_and_allow_a_missing_neighbour():
 # --- identification on exact geometry ---------------------------------------------------------------------
 
 def test_local_registration_is_the_least_squares_map():
-    """_fit_transform's closed forms against a general least-squares solver: the affine map of
+    """fit_registration's closed forms against a general least-squares solver: the affine map of
     >= 3 spread points (lstsq of [src 1] -> dst), the similarity (lstsq for c, s, tx, ty) of 2
     points or of collinear ones (too thin a spread to fix an affine's second axis), none for one
     point. Tolerance 1e-9 of the coefficients' size: rounding of the 2 x 2 normal equations
     (measured <= 1.1e-14 relative on 2000 random sets)."""
-    from slrecon.identify import _fit_transform
-
     rng = np.random.default_rng(5)
     for k in range(1, 9):
         for spread in ((30.0, 25.0), (30.0, 0.0)):  # 2-D spread, and collinear (on the u axis)
             src = rng.normal(size=(k, 2)) * spread + 300.0
             dst = src @ np.array([[1.1, 0.2], [-0.15, 0.9]]) + [12.0, -7.0] + rng.normal(size=(k, 2))
-            T, kind = _fit_transform(src, dst)
+            T, kind = fit_registration(src, dst)
             if k == 1:
                 assert T is None and kind == 2
                 continue
@@ -186,8 +184,6 @@ def test_split_spots_go_to_the_brighter_piece():
     epipolar line (along u, half a spacing away). The full identification keeps the fibre on the
     spot at the beam's position; and when the dim piece holds the fibre (as propagation can leave
     it on a torn neighbourhood), step 4b hands it to the brighter piece."""
-    from slrecon.identify import _State
-
     cal, F, ref = _setup("ms8")
     uv, col, truth = _spots(cal, F, _plane, noise=0.005)
     pieces = np.arange(10, 110, 10)
@@ -198,12 +194,13 @@ def test_split_spots_go_to_the_brighter_piece():
     ident = identify(U, Cc, ref, intensity=inten)
     np.testing.assert_array_equal(ident.fibre[:n], truth)
     assert np.all(ident.fibre[n:] == -1)
-    st = _State(U, colour_vectors(Cc), np.full(len(U), 0.01), ref, IdentifyOptions())
+    identifier = Identifier(U, Cc, ref)  # colour sigma: the options' floor, 0.01 rad
     for s in range(n):
-        st.assign(s if s not in pieces else n + int(np.flatnonzero(pieces == s)[0]), truth[s], 1.0, 2)
-    assert st.resolve_splits(inten) == len(pieces)
-    np.testing.assert_array_equal(st.fibre[:n], truth)
-    assert np.all(st.fibre[n:] == -1)
+        identifier.assign(s if s not in pieces else n + int(np.flatnonzero(pieces == s)[0]), truth[s], 1.0, 2)
+    assert identifier.resolve_splits(inten) == len(pieces)
+    split = identifier.identification()
+    np.testing.assert_array_equal(split.fibre[:n], truth)
+    assert np.all(split.fibre[n:] == -1)
 
 
 def test_identification_needs_the_epipolar_constraint_not_only_colour():
