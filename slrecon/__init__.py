@@ -11,7 +11,7 @@ Stages (one module each; numpy in, numpy out, inputs never modified):
                 "ncut" (the paper's normalized cut, eq. 2-3), "ncut_components", "watershed" (fast)
 ``synthetic``   spot images with known truth, for tests and benchmarks
 ``geometry``    ``Calibration``: projection (cv2.projectPoints), fibre rays, epipolar distances, triangulation
-``filters``     ``FilterSet``: filter sets from CSV curves / TOML bands / "rgb" / "ms8" (no slsim import)
+``FilterSet``   (slio.filters): filter sets from CSV curves / TOML bands / "rgb" / "ms8"
 ``reference``   ``ReferencePattern``: each fibre's reference-plane position and colour (from filters or a
                 labelled reference image)
 ``identify``    ``identify`` (exported as ``identify_spots``): the paper's identification (Delaunay
@@ -22,7 +22,8 @@ Stages (one module each; numpy in, numpy out, inputs never modified):
 ``decode``      ``decode_frame`` / ``decode_image``: the whole decoder
 ``outputs``     ``write_outputs``: spots.csv, decode.json (and the figure), atomically
 ``figures``     ``plot_decode``: decode.png (matplotlib, imported only when a figure is drawn)
-``calibrate``   camera (OpenCV Zhang, checkerboard) and projector (rays through one centre) calibration
+``calibrate``   camera (OpenCV Zhang, checkerboard) and projector (rays through one centre) calibration,
+                a package of one module each (``camera``, ``projector``) and ``frames`` (poses on disk)
 ``reconstruct`` triangulation of identified spots, rejection by ray-ray residual, PLY/CSV/mesh output
 ``cli``         ``slrecon decode | calibrate | reconstruct | truth-calib`` (``python -m slrecon.cli``)
 ``synthetic_pattern``  probe-like calibrations and exact spot positions on planes/spheres, for tests
