@@ -41,7 +41,7 @@ from slrecon.geometry import Calibration
 from slrecon.inputs import FrameData, FrameFormatError, read_frame
 from slrecon.reference import DEFAULT_PLANE_Z_MM
 
-__all__ = ["ReconstructOptions", "Reconstruction", "SurfaceError", "REJECT_REASONS", "triangulate_spots",
+__all__ = ["ReconstructOptions", "Reconstruction", "SurfaceErrorStats", "REJECT_REASONS", "triangulate_spots",
            "surface_mesh", "ply_text", "points_csv", "surface_distances", "surface_error", "surface_error_of",
            "reconstruct_frame", "write_reconstruction"]
 
@@ -99,8 +99,9 @@ class Reconstruction:
 
 
 @dataclass(frozen=True)
-class SurfaceError:
-    """Point-to-surface distances (mm) of n points: mean, std, median, rms, max."""
+class SurfaceErrorStats:
+    """Statistics of the point-to-surface distances of n points, mm: mean, std, median, rms, max (a
+    record of ``surface_error``, not an exception)."""
 
     n: int
     mean_mm: float
@@ -191,17 +192,17 @@ def surface_distances(points_mm, mesh) -> np.ndarray:
     return trimesh.proximity.closest_point(m, p)[1] if len(p) else np.zeros(0)
 
 
-def surface_error(points_mm, mesh) -> SurfaceError:
+def surface_error(points_mm, mesh) -> SurfaceErrorStats:
     """The statistics of the distances of points_mm (N, 3) to a mesh (``surface_distances``), mm."""
     return surface_error_of(surface_distances(points_mm, mesh))
 
 
-def surface_error_of(distances_mm) -> SurfaceError:
+def surface_error_of(distances_mm) -> SurfaceErrorStats:
     """The statistics of point-to-surface distances (N,) mm (NaN without points)."""
     d = np.asarray(distances_mm, dtype=np.float64).ravel()
     if not len(d):
-        return SurfaceError(n=0, mean_mm=np.nan, std_mm=np.nan, median_mm=np.nan, rms_mm=np.nan, max_mm=np.nan)
-    return SurfaceError(n=len(d), mean_mm=float(d.mean()), std_mm=float(d.std()), median_mm=float(np.median(d)),
+        return SurfaceErrorStats(n=0, mean_mm=np.nan, std_mm=np.nan, median_mm=np.nan, rms_mm=np.nan, max_mm=np.nan)
+    return SurfaceErrorStats(n=len(d), mean_mm=float(d.mean()), std_mm=float(d.std()), median_mm=float(np.median(d)),
                         rms_mm=float(np.sqrt(np.mean(d**2))), max_mm=float(d.max()))
 
 
