@@ -12,16 +12,19 @@ Stages (one module each; numpy in, numpy out, inputs never modified):
                 eq. 2-3), "ncut_components", "watershed" (fast)
 ``synthetic``   spot images with known truth, for tests and benchmarks
 ``geometry``    ``Calibration``: projection (cv2.projectPoints), fibre rays, epipolar distances, triangulation
-``filters``     ``FilterSet``: filter sets from CSV curves / TOML bands / "rgb" / "ms8" (no slsim import)
+``FilterSet``   (slio.filters): filter sets from CSV curves / TOML bands / "rgb" / "ms8"
 ``reference``   ``ReferencePattern``: each fibre's reference-plane position and colour (from filters or a
                 labelled reference image)
 ``identify``    ``identify`` (exported as ``identify_spots``): the paper's identification (Delaunay
                 neighbours, clockwise colour stacks, seeds, propagation by local registration,
                 rejection against the calibration)
 ``metrics``     the paper's Sen/Pre of detection and identification against slsim truth
-``io``          ``read_frame``: slsim frame directories read with numpy/json; atomic output
-``decode``      ``decode_frame`` / ``decode_image``: the whole decoder; ``write_outputs`` (csv, json, figure)
-``calibrate``   camera (OpenCV Zhang, checkerboard) and projector (rays through one centre) calibration
+``inputs``      ``read_frame``: slsim frame directories and image files, read with numpy/json
+``decode``      ``decode_frame`` / ``decode_image``: the whole decoder
+``outputs``     ``write_outputs``: spots.csv, decode.json (and the figure), atomically
+``figures``     ``plot_decode``: decode.png (matplotlib, imported only when a figure is drawn)
+``calibrate``   camera (OpenCV Zhang, checkerboard) and projector (rays through one centre) calibration,
+                a package of one module each (``camera``, ``projector``) and ``frames`` (poses on disk)
 ``reconstruct`` triangulation of identified spots, rejection by ray-ray residual, PLY/CSV/mesh output
 ``cli``         ``slrecon decode | calibrate | reconstruct | truth-calib`` (``python -m slrecon.cli``)
 ``synthetic_pattern``  probe-like calibrations and exact spot positions on planes/spheres, for tests
@@ -69,7 +72,8 @@ from slrecon.identify import Identification, IdentifyOptions
 from slrecon.identify import identify as identify_spots
 from slrecon.metrics import DecodeMetrics, decode_metrics
 from slrecon.inputs import read_frame
-from slrecon.decode import DecodeResult, decode_frame, decode_image, write_outputs
+from slrecon.decode import DECODE_METHODS, DecodeResult, decode_frame, decode_image
+from slrecon.outputs import write_outputs
 from slrecon.geometry import CalibrationError, save_calibration
 from slrecon.calibrate import (CalibrationInputError, CalibrationWarning, CameraCalibration, Checkerboard,
                                PoseSpots, ProjectorCalibration, calibrate_camera, calibrate_frames,
@@ -79,8 +83,9 @@ from slrecon.reconstruct import ReconstructOptions, Reconstruction, reconstruct_
 __all__ = ["colour_vectors", "remove_specular", "smooth", "spectral_angle", "SEGMENT_METHODS", "Segmentation",
            "SegmentationWarning", "segment_spots", "WavelengthLUT", "Calibration", "load_calibration",
            "FilterSet", "load_filter_set", "ReferencePattern", "Identification", "IdentifyOptions",
-           "identify_spots", "DecodeMetrics", "decode_metrics", "read_frame", "DecodeResult", "decode_frame",
-           "decode_image", "write_outputs", "CalibrationError", "save_calibration", "CalibrationInputError",
-           "CalibrationWarning", "CameraCalibration", "Checkerboard", "PoseSpots", "ProjectorCalibration",
-           "calibrate_camera", "calibrate_frames", "calibrate_projector", "calibration_from_results",
-           "truth_calibration", "ReconstructOptions", "Reconstruction", "reconstruct_frame", "triangulate_spots"]
+           "identify_spots", "DecodeMetrics", "decode_metrics", "read_frame", "DECODE_METHODS", "DecodeResult",
+           "decode_frame", "decode_image", "write_outputs", "CalibrationError", "save_calibration",
+           "CalibrationInputError", "CalibrationWarning", "CameraCalibration", "Checkerboard", "PoseSpots",
+           "ProjectorCalibration", "calibrate_camera", "calibrate_frames", "calibrate_projector",
+           "calibration_from_results", "truth_calibration", "ReconstructOptions", "Reconstruction", "reconstruct_frame",
+           "triangulate_spots"]
