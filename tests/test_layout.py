@@ -108,3 +108,19 @@ def test_the_import_graph_has_no_cycle():
         if module not in state:
             cycle = visit(module, [module])
             assert cycle is None, " -> ".join(cycle)
+
+
+#: a module (or compiled kernel file) longer than this must hold one concept and say which in its docstring
+MODULE_LINES = 600
+
+
+def test_a_long_module_says_which_one_concept_it_holds():
+    long = []
+    for package in PACKAGES:
+        for path in sorted((REPO / package).rglob("*.py")) + sorted((REPO / package).rglob("*.pyx")):
+            text = path.read_text()
+            if text.count("\n") > MODULE_LINES:
+                docstring = ast.get_docstring(ast.parse(text)) if path.suffix == ".py" else text[:3000]
+                if "One concept" not in (docstring or ""):
+                    long.append(f"{path.relative_to(REPO)}: {text.count(chr(10))} lines")
+    assert not long, f"split these, or say in the docstring which one concept they hold ('One concept: ...'): {long}"
