@@ -56,6 +56,12 @@ class DiffusionTerm:
     beam's footprint (slsim.diffusion). Distances are Euclidean (as in dipole BSSRDF rendering);
     light entering one shape leaves only that shape; a footprint cut by an edge or a shadow is
     treated as whole; diffuse light does not light other surfaces (MODELLED ASSUMPTIONS).
+
+    Each beam's profile is zero beyond its support r_max (slsim.diffusion.beam_profiles), so a hit
+    sums only the beams whose support reaches it: a uniform grid of cells (``BeamGrid``) lists, per
+    cell, the beams whose support reaches the cell (a few of the 127), in ascending beam order, and
+    each hit loops over its cell's list. A beam left out contributes exactly 0 (the sum of the
+    others in the same order is the same float), so the radiance is bit for bit the all-beams sum.
     """
 
     def __init__(self, mscene: mi.Scene, scene: Scene, projector: Projector, filter_set: FilterSet):
@@ -98,18 +104,21 @@ class DiffusionTerm:
         self.table = mi.Float(table.astype(np.float32).ravel())
         self.weight = mi.Float(weight.astype(np.float32).ravel())
         self.shapes = [(mi.ShapePtr(m), i) for i, m in meshes.items() if tissue_of[i] is not None]
+        self.grid = BeamGrid(hits, r_max)
 
     def radiance(self, si: mi.SurfaceInteraction3f) -> list[mi.Float]:
         """Per-channel subsurface radiance (W/(mm^2 sr)) at the hits ``si`` (0 off diffusion tissue)."""
         lane_shape = mi.Int32(-1)
         for ptr, index in self.shapes:
             lane_shape = dr.select(si.is_valid() & (si.shape == ptr), index, lane_shape)
-        n, C, S = self.n_beams, self.n_channels, self.n_samples
+        C, S = self.n_channels, self.n_samples
+        first, end = self.grid.range_at(si.p)
 
-        def cond(j, *acc):
-            return j < n
+        def cond(i, *acc):
+            return i < end
 
-        def body(j, *acc):
+        def body(i, *acc):
+            j = dr.gather(mi.UInt32, self.grid.beams, i, i < end)
             same = (dr.gather(mi.Int32, self.beam_shape, j) == lane_shape) & (lane_shape >= 0)
             d = dr.norm(si.p - mi.Point3f(*(dr.gather(mi.Float, e, j) for e in self.entry)))
             x = d * dr.gather(mi.Float, self.inv_step, j)
@@ -119,12 +128,63 @@ class DiffusionTerm:
             lo = dr.gather(mi.Float, self.table, base, inside)
             hi = dr.gather(mi.Float, self.table, base + 1, inside)
             profile = dr.select(inside, dr.fma(x - mi.Float(k), hi - lo, lo), 0.0)
-            return (j + 1, *(a + profile * dr.gather(mi.Float, self.weight, j * C + c, inside)
+            return (i + 1, *(a + profile * dr.gather(mi.Float, self.weight, j * C + c, inside)
                              for c, a in enumerate(acc)))
 
-        state = dr.while_loop((dr.zeros(mi.UInt32, dr.width(si.p)), *(dr.zeros(mi.Float, dr.width(si.p))
-                                                                      for _ in range(C))), cond, body)
+        state = dr.while_loop((first, *(dr.zeros(mi.Float, dr.width(si.p)) for _ in range(C))), cond, body)
         return list(state[1:])
+
+
+class BeamGrid:
+    """Which beams' diffusion support reaches a point: a uniform grid over the beams' entry points.
+
+    entry_mm : (B, 3) entry points; reach_mm : (B,) support radii. Cells are cubes of the largest
+    reach (so a beam reaches at most 3 x 3 x 3 cells), at most MAX_CELLS_PER_AXIS per axis; cell c
+    lists, ascending, every beam whose support (its reach widened by REACH_MARGIN, against float32
+    distances) touches the cell: ``beams[start[c]:start[c + 1]]``.
+    """
+
+    MAX_CELLS_PER_AXIS = 64
+    REACH_MARGIN = (1e-3, 1e-3)  # relative, mm: conservative against float32 rounding of d and r_max
+
+    def __init__(self, entry_mm: np.ndarray, reach_mm: np.ndarray):
+        reach = np.asarray(reach_mm, dtype=np.float64) * (1 + self.REACH_MARGIN[0]) + self.REACH_MARGIN[1]
+        entry = np.asarray(entry_mm, dtype=np.float64).reshape(-1, 3)
+        if not len(entry):
+            entry, reach = np.zeros((0, 3)), np.zeros(0)
+        far = float(reach.max(initial=1.0))
+        lo = entry.min(axis=0, initial=0.0) - far
+        hi = entry.max(axis=0, initial=0.0) + far
+        cell = max(far, float(np.max(hi - lo)) / self.MAX_CELLS_PER_AXIS)
+        dims = np.maximum(np.ceil((hi - lo) / cell).astype(np.int64), 1)
+        lists: list[list[int]] = [[] for _ in range(int(np.prod(dims)))]
+        for j, (p, r) in enumerate(zip(entry, reach, strict=True)):
+            first = np.clip(np.floor((p - r - lo) / cell).astype(np.int64), 0, dims - 1)
+            last = np.clip(np.floor((p + r - lo) / cell).astype(np.int64), 0, dims - 1)
+            for cz in range(first[2], last[2] + 1):
+                for cy in range(first[1], last[1] + 1):
+                    for cx in range(first[0], last[0] + 1):
+                        box_lo = lo + cell * np.array([cx, cy, cz])
+                        gap = np.maximum(np.maximum(box_lo - p, p - (box_lo + cell)), 0.0)
+                        if np.linalg.norm(gap) <= r:
+                            lists[(cz * dims[1] + cy) * dims[0] + cx].append(j)
+        start = np.concatenate([[0], np.cumsum([len(c) for c in lists])]).astype(np.uint32)
+        self.n_listed = int(start[-1])
+        self.origin = [float(v) for v in lo]
+        self.cell_mm, self.dims = cell, [int(v) for v in dims]
+        self.start = mi.UInt32(start)
+        self.beams = mi.UInt32(np.array([j for c in lists for j in c] or [0], dtype=np.uint32))
+
+    def range_at(self, p: mi.Point3f) -> tuple[mi.UInt32, mi.UInt32]:
+        """Per lane, [first, end) of its cell's beam list in ``beams`` (empty outside the grid)."""
+        index = [mi.Int32(dr.floor((p[k] - self.origin[k]) / self.cell_mm)) for k in range(3)]
+        inside = (index[0] >= 0) & (index[1] >= 0) & (index[2] >= 0)
+        for k in range(3):
+            inside &= index[k] < self.dims[k]
+        cell = mi.UInt32((index[2] * self.dims[1] + index[1]) * self.dims[0] + index[0])
+        first = dr.gather(mi.UInt32, self.start, cell, inside)
+        end = dr.gather(mi.UInt32, self.start, cell + 1, inside)
+        return first, end
 
 
 def _cumulative(mass: np.ndarray) -> np.ndarray:
