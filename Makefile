@@ -11,7 +11,7 @@ STAMP := $(VENV)/.installed
 .PHONY: demo test bench clean
 
 # the venv, the package installed and its kernels compiled; redone when a kernel source (.pyx) changes
-$(STAMP): pyproject.toml setup.py $(wildcard slrecon/*.pyx slrecon/*/*.pyx)
+$(STAMP): pyproject.toml setup.py $(wildcard slrecon/*.pyx slrecon/*/*.pyx slsim/*.pyx)
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'

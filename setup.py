@@ -1,6 +1,6 @@
-"""The compiled part of slrecon (its metadata is in pyproject.toml): the decoder's inner loops, one
-Cython module beside each stage that calls it (``KERNEL_MODULES``), built when the package is
-installed; slrecon/__init__.py checks that each one is.
+"""The compiled parts (the package's metadata is in pyproject.toml): the decoder's inner loops, and the
+simulator's camera inverse, one Cython module beside each stage that calls it (``KERNEL_MODULES``),
+built when the package is installed; slrecon/__init__.py checks that its own are.
 
 Each kernel is a loop nest that numpy could only express with large temporary arrays or a Python
 loop per spot. Not numba: loading llvmlite's LLVM into a process that runs Mitsuba's LLVM backend
@@ -18,6 +18,7 @@ KERNEL_MODULES = [
     "slrecon.segment._kernels",     # segment: noise differences, H-maxima, watershed, spot mask and measures
     "slrecon._identify_kernels",    # identify: neighbour-stack alignment
     "slrecon._geometry_kernels",    # geometry: point-to-polyline (epipolar) distances
+    "slsim._camera_kernels",        # camera: the distortion's fixed-point inverse (pixel rays)
 ]
 
 setup(ext_modules=[Extension(name, [name.replace(".", "/") + ".pyx"], extra_compile_args=["-ffp-contract=off"])

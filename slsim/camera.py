@@ -22,6 +22,7 @@ import numpy as np
 
 from slio.errors import InputError
 from slio.validate import ConfigError, check_finite_fields, check_keys, read_toml
+from slsim._camera_kernels import undistort_points
 
 #: Named cameras: ``cameras/NAME.toml`` with [provenance], [geometry] (this module) and [sensor] tables.
 CAMERAS_DIR = Path(__file__).resolve().parents[1] / "cameras"
@@ -91,14 +92,9 @@ class CameraConfig:
         """(N, 2) normalised distorted -> undistorted coordinates (fixed-point inverse, as OpenCV)."""
         if not self.has_distortion:
             return np.array(xy_d, dtype=np.float64)
-        k1, k2, p1, p2, k3 = self.distortion
-        xd, yd = xy_d[:, 0], xy_d[:, 1]
-        x, y = xd.copy(), yd.copy()
-        for _ in range(UNDISTORT_ITERATIONS):
-            r2 = x * x + y * y
-            s = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-            x, y = ((xd - 2 * p1 * x * y - p2 * (r2 + 2 * x * x)) / s,
-                    (yd - p1 * (r2 + 2 * y * y) - 2 * p2 * x * y) / s)
+        xy_d = np.asarray(xy_d, dtype=np.float64)
+        x, y = undistort_points(np.ascontiguousarray(xy_d[:, 0]), np.ascontiguousarray(xy_d[:, 1]), *self.distortion,
+                                UNDISTORT_ITERATIONS)  # compiled: the numpy loop took 0.7 s for a 1024 x 768 frame
         return np.column_stack([x, y])
 
     def project(self, points_mm: np.ndarray) -> np.ndarray:

@@ -28,6 +28,33 @@ def test_camera_projection_agrees_with_opencv(distortion):
                                atol=1e-10)
 
 
+def _undistort_definition(distortion, xy_d, iterations):
+    """The fixed-point inverse as plain numpy (what slsim._camera_kernels compiles)."""
+    k1, k2, p1, p2, k3 = distortion
+    xd, yd = xy_d[:, 0], xy_d[:, 1]
+    x, y = xd.copy(), yd.copy()
+    for _ in range(iterations):
+        r2 = x * x + y * y
+        s = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        x, y = ((xd - 2 * p1 * x * y - p2 * (r2 + 2 * x * x)) / s, (yd - p1 * (r2 + 2 * y * y) - 2 * p2 * x * y) / s)
+    return np.column_stack([x, y])
+
+
+def test_compiled_undistortion_is_the_fixed_point_iteration():
+    from slsim.camera import UNDISTORT_ITERATIONS
+
+    camera = CameraConfig(distortion=ENDOSCOPE_DISTORTION)
+    xy_d = np.random.default_rng(3).uniform(-0.7, 0.7, (20_000, 2))
+    # the same double operations in the same order: equal up to float64 rounding (exactly, with the
+    # compiler's -ffp-contract=off; 1e-15 leaves room for another compiler's operation order)
+    np.testing.assert_allclose(camera.undistort(xy_d), _undistort_definition(ENDOSCOPE_DISTORTION, xy_d,
+                                                                             UNDISTORT_ITERATIONS), rtol=0, atol=1e-15)
+    small = CameraConfig(width_px=16, height_px=12, distortion=ENDOSCOPE_DISTORTION)
+    v, u = np.mgrid[0:12, 0:16]  # the cached rays are the pixel centres', row by row
+    np.testing.assert_array_equal(small.pixel_centre_rays(), small.pixel_rays(np.column_stack([u.ravel(), v.ravel()])
+                                                                              .astype(np.float64)))
+
+
 def test_vignetting_is_cos4_of_the_chief_ray():
     camera = CameraConfig(width_px=64, height_px=48, vignetting_poly=(-0.1, 0.0))
     factor = camera.relative_illumination()
