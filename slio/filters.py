@@ -244,7 +244,8 @@ def _checked(spec: str, names, wavelength_nm, transmission, kind: str, record: d
     dark = np.flatnonzero(~(transmission.max(axis=1) > 0))
     if len(dark):
         raise FilterError(f"{spec}: channel {names[int(dark[0])]!r}: expected a response > 0 somewhere")
-    unit = transmission / np.linalg.norm(transmission, axis=1, keepdims=True)
+    scaled = transmission / transmission.max(axis=1, keepdims=True)  # > 0 (checked): its norm is >= 1
+    unit = scaled / np.linalg.norm(scaled, axis=1, keepdims=True)
     cosine = np.triu(unit @ unit.T, 1)
     if cosine.max(initial=0.0) > MAX_CHANNEL_COSINE:
         i, j = np.unravel_index(np.argmax(cosine), cosine.shape)

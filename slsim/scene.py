@@ -117,6 +117,7 @@ class Scene:
 #: Plausibility bound of scene coordinates (camera frame): 10 m, far beyond any endoscopic view, and
 #: where float32 vertices (the renderer's) still resolve 1 um.
 MAX_SCENE_MM = 1.0e4
+MAX_SPHERE_SUBDIVISIONS = 8
 
 #: Fields every [[shape]] table may hold besides its type's own: its name and what it is made of
 #: (exactly one of ``albedo``, a grey Lambertian paint, or ``material``, a tissue; see slsim.tissue).
@@ -131,17 +132,31 @@ def _keys(table: dict, source: str, field: str, required: tuple, optional: tuple
                optional=(*COMMON_KEYS[1:], *optional))
 
 
+def _within_scene(values: tuple[float, ...], source: str, field: str) -> tuple[float, ...]:
+    """``values`` if every one is within MAX_SCENE_MM of the camera, else ConfigError."""
+    if any(abs(v) > MAX_SCENE_MM for v in values):
+        raise ConfigError(f"{source}: {field}: expected lengths within {MAX_SCENE_MM:g} mm (an endoscopic scene), "
+                          f"got {list(values) if len(values) > 1 else values[0]}")
+    return values
+
+
 def _frame(table: dict, source: str, field: str) -> tuple[np.ndarray, np.ndarray]:
     """centre_mm (3,) and unit normal (3,) of a planar shape's table."""
-    centre = np.array(as_vector(table["center_mm"], source=source, field=f"{field}.center_mm", length=3))
+    centre = np.array(_within_scene(as_vector(table["center_mm"], source=source, field=f"{field}.center_mm", length=3),
+                                    source, f"{field}.center_mm"))
     normal = np.array(as_vector(table["normal"], source=source, field=f"{field}.normal", length=3))
-    if np.linalg.norm(normal) == 0:
+    if not np.any(normal):
         raise ConfigError(f"{source}: {field}.normal: expected a non-zero vector, got {normal.tolist()}")
+    with np.errstate(over="ignore"):
+        overflows = not np.isfinite(np.linalg.norm(normal))
+    if overflows:  # huge components: scale before the norm
+        normal = normal / np.max(np.abs(normal))
     return centre, normal / np.linalg.norm(normal)
 
 
 def _size(table: dict, source: str, field: str, key: str = "size_mm") -> tuple[float, float]:
-    size = as_vector(table[key], source=source, field=f"{field}.{key}", length=2)
+    size = _within_scene(as_vector(table[key], source=source, field=f"{field}.{key}", length=2), source,
+                         f"{field}.{key}")
     if min(size) <= 0:
         raise ConfigError(f"{source}: {field}.{key}: expected positive sizes, got {list(size)}")
     return size
@@ -153,7 +168,7 @@ def _plane(table: dict, source: str, field: str) -> list[Part]:
     size = _size(table, source, field)
     if "thickness_mm" in table:  # a closed slab (needed for a volumetric medium)
         thickness = as_float(table["thickness_mm"], source=source, field=f"{field}.thickness_mm", minimum=0,
-                             strict_min=True)
+                             strict_min=True, maximum=MAX_SCENE_MM)
         return [("", shapes.slab(center_mm=centre, normal=n, size_mm=size, thickness_mm=thickness), False, None)]
     helper = np.array([0.0, 1.0, 0.0]) if abs(n[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
     e1 = np.cross(helper, n)
@@ -169,9 +184,14 @@ def _plane(table: dict, source: str, field: str) -> list[Part]:
 
 def _sphere(table: dict, source: str, field: str) -> list[Part]:
     _keys(table, source, field, ("center_mm", "radius_mm"), ("subdivisions",))
-    centre = as_vector(table["center_mm"], source=source, field=f"{field}.center_mm", length=3)
-    radius = as_float(table["radius_mm"], source=source, field=f"{field}.radius_mm", minimum=0, strict_min=True)
+    centre = _within_scene(as_vector(table["center_mm"], source=source, field=f"{field}.center_mm", length=3),
+                           source, f"{field}.center_mm")
+    radius = as_float(table["radius_mm"], source=source, field=f"{field}.radius_mm", minimum=0, strict_min=True,
+                      maximum=MAX_SCENE_MM)
     subdivisions = as_int(table.get("subdivisions", 5), source=source, field=f"{field}.subdivisions", minimum=1)
+    if subdivisions > MAX_SPHERE_SUBDIVISIONS:
+        raise ConfigError(f"{source}: {field}.subdivisions: expected at most {MAX_SPHERE_SUBDIVISIONS} (an icosphere "
+                          f"of 20 x 4^n faces: 1.3 M at 8), got {subdivisions}")
     mesh = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
     mesh.apply_translation(centre)
     return [("", mesh, True, None)]
@@ -236,6 +256,12 @@ def _generated(kind: str) -> Callable[[dict, str, str], list[Part]]:
         extra = CHECKERBOARD_KEYS if kind == "checkerboard" else ()
         _keys(table, source, field, (), (*arguments, *extra))
         kwargs = {k: v for k, v in table.items() if k in arguments}
+        for key, value in kwargs.items():  # lengths and counts beyond any endoscopic scene, before building it
+            numbers = value if isinstance(value, list) else [value]
+            if any(isinstance(v, (int, float)) and not isinstance(v, bool) and not abs(v) <= MAX_SCENE_MM
+                   for v in numbers):
+                raise ConfigError(f"{source}: {field}.{key}: expected finite values within {MAX_SCENE_MM:g}, "
+                                  f"got {value!r}")
         try:
             if "pose_index" in table:  # one of the calibration set's standard poses
                 fixed = [k for k in ("center_mm", "normal", "rotation_deg") if k in table]
