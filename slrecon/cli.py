@@ -7,7 +7,8 @@
 Reads the frame's ``image_dn`` when present (else ``image``), the filter set named by the frame
 record (``record.filter_set.spec``: rgb, ms8 or a recorded file) unless ``--filters`` is given, and
 the frame's calibration unless ``--calib`` is given. A bare image file (slrecon.inputs.read_image: a
-16-bit PNG/TIFF, a multi-page TIFF of one page per channel, an (H, W, C) .npy or a one-array .npz)
+16-bit PNG/TIFF, a multi-page TIFF of one page per channel, an (H, W, C) .npy or a one-array .npz, of
+linear values: an 8-bit image is refused, being a gamma-encoded display image)
 records neither, so it needs ``--filters`` and ``--calib``; ``--black-level`` is subtracted from it
 (default 0; a frame records its own). Writes DIR/spots.csv, DIR/decode.json (with the paper's
 detection and identification metrics when the frame has truth) and DIR/decode.png, atomically.

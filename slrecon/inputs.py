@@ -23,9 +23,15 @@ from real captures have no depth or normals).
 channels are, the calibration comes separately) as a ``FrameData`` without record or truth:
 
 * ``.npy``: one (H, W, C) or (H, W) array; ``.npz``: an archive of exactly one such array;
-* ``.png``, ``.tif``, ``.tiff``: read by OpenCV as stored (``IMREAD_UNCHANGED``: 8/16-bit or
+* ``.png``, ``.tif``, ``.tiff``: read by OpenCV as stored (``IMREAD_UNCHANGED``: 16-bit or
   float); one page of 1, 3 or 4 channels, or a multi-page TIFF of single-channel pages, one per
   channel (OpenCV reads at most 4 samples per pixel: save a larger band stack that way or as .npy).
+
+The pixels must be linear sensor values (proportional to the light), 16-bit (or more) integers or
+floating point: an 8-bit image of any kind is refused (``ImageReadError``), as an 8-bit file is
+almost always a display image, gamma-encoded (sRGB: value ~ light^(1/2.2)), whose colour ratios
+and intensities are not the light's, and it is quantised to 256 levels where a sensor gives 4096
+or more. 8-bit values known to be linear can be saved as float (``image.astype(np.float32)``).
 
 Channels are in the filter set's band order, with one exception: a 3/4-channel PNG/TIFF stores
 R, G, B(, A), which OpenCV returns as B, G, R(, A); for a filter set whose channels are named
@@ -180,6 +186,10 @@ def read_image(path, filters: FilterSet, *, black_level_dn: float = 0.0) -> Fram
         raw, colour = _load_cv2(path)
     if not (np.issubdtype(raw.dtype, np.integer) or np.issubdtype(raw.dtype, np.floating)):  # bool is neither
         raise ImageReadError(f"{path}: dtype {raw.dtype}: expected integer or floating-point pixels")
+    if np.issubdtype(raw.dtype, np.integer) and raw.dtype.itemsize == 1:
+        raise ImageReadError(f"{path}: dtype {raw.dtype}: expected 16-bit integer or floating-point linear values "
+                             f"(an 8-bit image is a gamma-encoded display image, not the sensor's linear values; save "
+                             f"the raw read-out as 16-bit PNG/TIFF, or linear 8-bit values as float .npy)")
     if raw.ndim == 2:
         raw = raw[..., None]
     if raw.ndim != 3 or min(raw.shape) < 1:
