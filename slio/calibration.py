@@ -24,11 +24,20 @@ ray_fit_rms_mm [F] and ray_n_poses [F] aligned with fibre_id, centre_fit_rms_mm,
 uncalibrated_fibres [{fibre_id, n_poses}], warnings). ``CalibrationData.load`` also reads a frame's
 ``frame.json`` (its ``calibration``) and a bare object without the header. A missing key, a wrong
 shape, duplicate fibre ids or a missing (null) or non-finite ray is a ``CalibrationError`` that
-names the file, the key and the fibre.
+names the file, the key and the fibre; so is a value no real system has (plausibility bounds, so
+that a mistyped calibration is an error, not a decode that silently identifies nothing): K not of
+OpenCV's form [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0 (OpenCV ignores a skew and the
+last row: such a K would be used as another one), a distortion coefficient beyond
+``DISTORTION_BOUNDS``, a centre wavelength outside ``WAVELENGTH_RANGE_NM``, a projector centre
+farther than ``MAX_PROJECTOR_DISTANCE_MM``, fibre ids that are not integers >= 0, and, against the
+image size (``image_size_px``, or the image's where a calibration meets one:
+``CalibrationData.check_image_size``), a principal point far outside the image or a focal length
+giving a field of view outside 0.6-178 deg.
 """
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -41,12 +50,33 @@ from slio.jsonable import json_ready
 from slio.validate import read_json
 
 __all__ = ["CalibrationData", "CalibrationError", "CALIBRATION_FORMAT", "CALIBRATION_VERSION", "CAMERA_POSE",
-           "simulated_calibration", "save_calibration"]
+           "DISTORTION_BOUNDS", "WAVELENGTH_RANGE_NM", "MAX_PROJECTOR_DISTANCE_MM", "simulated_calibration",
+           "save_calibration", "is_calibration_file"]
 
 CALIBRATION_FORMAT = "slrecon-calibration"
 CALIBRATION_VERSION = 1
 #: the camera's pose in a simulated frame: the camera frame is the world frame
 CAMERA_POSE = "identity: the camera frame is the world frame"
+
+#: The largest magnitude of each OpenCV distortion coefficient, in OpenCV's order (k1 k2 p1 p2 k3 k4 k5 k6
+#: s1 s2 s3 s4 tau_x tau_y). A real lens is nearly a pinhole near its axis: at the normalised radius
+#: r = 0.1 (5.7 deg off axis) its distortion moves an image point by at most a few percent of r (the
+#: strongly barrel-distorted wide-angle lenses of endoscopes, k1 ~ -0.5: 0.5 %). Each bound is where
+#: the coefficient's term alone would move it there by ~100 % of r, far beyond any lens: radial k1..k6
+#: (r^2, r^4, r^6 terms, k4..k6 in the rational model's denominator) 1 / r^2n = 1e2, 1e4, 1e6;
+#: tangential p1, p2 (displacement <= 3 |p| r^2) 3; thin prism s1, s3 (r^2) 1 / r = 10 and s2, s4 (r^4)
+#: 1 / r^3 = 1e3; the sensor tilts tau_x, tau_y (rad) pi / 4, a 45 deg tilt no camera has. A
+#: coefficient beyond its bound is a mistake (units, a transcription, a diverged fit; e.g. k1 = 1e10),
+#: with which every spot's ray would miss the image.
+DISTORTION_BOUNDS = {"k1": 1e2, "k2": 1e4, "p1": 3.0, "p2": 3.0, "k3": 1e6, "k4": 1e2, "k5": 1e4, "k6": 1e6,
+                     "s1": 10.0, "s2": 1e3, "s3": 10.0, "s4": 1e3, "tau_x": math.pi / 4, "tau_y": math.pi / 4}
+#: the centre wavelengths a fibre can have, nm: what camera sensors see (silicon 200-1100 nm, InGaAs to
+#: 2600 nm), with a margin
+WAVELENGTH_RANGE_NM = (100.0, 3000.0)
+#: the projector centre's largest distance from the camera, mm (10 m, the bound slsim puts on a scene)
+MAX_PROJECTOR_DISTANCE_MM = 10_000.0
+#: the focal length's range in image sizes (fx / width, fy / height): fields of view 0.6-178 deg
+FOCAL_RANGE_IMAGE_SIZES = (0.01, 100.0)
 
 
 class CalibrationError(InputError):
@@ -68,9 +98,51 @@ def _array(d: dict, key: str, shape: tuple, where: str) -> np.ndarray:
     return a
 
 
+def _check_camera_matrix(K: np.ndarray, where: str) -> None:
+    """K of OpenCV's form [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], fx, fy > 0 (cv2.projectPoints reads fx,
+    fy, cx, cy alone: a skew or another last row would silently be a different camera)."""
+    fx, fy = K[0, 0], K[1, 1]
+    if not (fx > 0 and fy > 0):
+        raise CalibrationError(f"{where}: K: expected positive focal lengths K[0][0] (fx) and K[1][1] (fy), "
+                               f"got fx = {fx:g}, fy = {fy:g}")
+    zeros = np.array([K[0, 1] / fx, K[1, 0] / fy, K[2, 0], K[2, 1], K[2, 2] - 1.0])
+    if np.any(np.abs(zeros) > 1e-9):
+        raise CalibrationError(f"{where}: K: expected the form [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (OpenCV's camera "
+                               f"matrix, no skew), got {K.tolist()}")
+
+
+def _check_intrinsics_for(K: np.ndarray, width_px: int, height_px: int, where: str) -> None:
+    """A principal point within half an image of the image (a lens's axis meets the sensor near its
+    centre; a crop moves it off centre, never far outside) and a focal length of 0.01-100 image sizes."""
+    cx, cy = K[0, 2], K[1, 2]
+    if not (-width_px / 2 <= cx <= 1.5 * width_px and -height_px / 2 <= cy <= 1.5 * height_px):
+        raise CalibrationError(f"{where}: K: principal point ({cx:g}, {cy:g}) px is far outside the {width_px} x "
+                               f"{height_px} image (expected within half an image of it)")
+    low, high = FOCAL_RANGE_IMAGE_SIZES
+    for name, f, size in (("fx", K[0, 0], width_px), ("fy", K[1, 1], height_px)):
+        if not low * size <= f <= high * size:
+            fov = 2 * math.degrees(math.atan(size / (2 * f)))
+            raise CalibrationError(f"{where}: K: focal length {name} = {f:g} px gives a field of view of {fov:.3g} deg "
+                                   f"over the image's {size} px (expected {name} of {low:g}-{high:g} x {size} px: "
+                                   f"0.6-178 deg)")
+
+
+def _check_distortion(dist: np.ndarray, where: str) -> None:
+    for i, (name, value) in enumerate(zip(DISTORTION_BOUNDS, dist)):
+        bound = DISTORTION_BOUNDS[name]
+        if abs(value) > bound:
+            raise CalibrationError(f"{where}: distortion[{i}] ({name}): expected |{name}| <= {bound:g} (no real lens "
+                                   f"comes near; slio.calibration.DISTORTION_BOUNDS), got {value:g}")
+
+
 def _fibre_list(ids: np.ndarray, limit: int = 10) -> str:
     shown = ", ".join(str(int(i)) for i in ids[:limit])
     return shown + (f", ... ({len(ids)} in all)" if len(ids) > limit else "")
+
+
+def _number_list(values: np.ndarray, limit: int = 5) -> str:
+    shown = ", ".join(f"{v:g}" for v in values[:limit])
+    return shown + (", ..." if len(values) > limit else "")
 
 
 def _ray_row(r):
@@ -106,6 +178,8 @@ class CalibrationData:
     ray_direction : (F, 3) unit vectors, camera frame. fibre_id : (F,) ids of the rays (default 0..F-1).
     centre_wavelength_nm : (F,) or None. image_size_px : (width, height) or None.
     projector_rotation : (3, 3) or None. quality : the calibration file's informative record or None.
+    source : where it was read from (a file, or a frame's ``frame.json: calibration``), for messages;
+    None when built in memory.
     """
 
     K: np.ndarray
@@ -117,6 +191,7 @@ class CalibrationData:
     fibre_id: np.ndarray = field(default=None)
     quality: dict | None = None
     projector_rotation: np.ndarray | None = None
+    source: str | None = None
 
     def __post_init__(self):
         if self.fibre_id is None:
@@ -125,6 +200,16 @@ class CalibrationData:
     @property
     def n_fibres(self) -> int:
         return len(self.ray_direction)
+
+    def check_image_size(self, width_px: int, height_px: int, *, image: str) -> None:
+        """CalibrationError unless this calibration fits the image ``image`` (its name, for the message)
+        of width_px x height_px: the ``image_size_px`` it records, if any, is that size, and its principal
+        point and focal length are plausible for it (module docstring)."""
+        where = self.source or "calibration"
+        if self.image_size_px is not None and tuple(self.image_size_px) != (width_px, height_px):
+            raise CalibrationError(f"{where}: image_size_px: {tuple(self.image_size_px)} but the image is {width_px} x "
+                                   f"{height_px} ({image}): a calibration of another camera or resolution")
+        _check_intrinsics_for(self.K, width_px, height_px, where)
 
     @classmethod
     def from_dict(cls, d: Any, *, where: str = "calibration") -> CalibrationData:
@@ -141,17 +226,23 @@ class CalibrationData:
                 raise CalibrationError(f"{where}: version: this software reads {CALIBRATION_FORMAT} version "
                                        f"{CALIBRATION_VERSION}, the file is version {d['version']!r}")
         K = _array(d, "K", (3, 3), where)
+        _check_camera_matrix(K, where)
         dist = _array(d, "distortion", (None,), where) if "distortion" in d else np.zeros(5)
         if dist.size not in (4, 5, 8, 12, 14):
             raise CalibrationError(f"{where}: distortion: expected 4, 5, 8, 12 or 14 OpenCV coefficients, "
                                    f"got {dist.size}")
+        _check_distortion(dist, where)
         centre = _array(d, "projector_centre_mm", (3,), where)
+        if np.linalg.norm(centre) > MAX_PROJECTOR_DISTANCE_MM:
+            raise CalibrationError(f"{where}: projector_centre_mm: {centre.tolist()} is farther than "
+                                   f"{MAX_PROJECTOR_DISTANCE_MM:g} mm from the camera (expected mm, camera frame)")
         rays = _rays(d, where)
         ids = np.arange(len(rays))
         if "fibre_id" in d:
             fid = _array(d, "fibre_id", (len(rays),), where)
-            if np.any(fid != np.round(fid)):
-                raise CalibrationError(f"{where}: fibre_id: expected integers")
+            if np.any(fid != np.round(fid)) or np.any(fid < 0) or np.any(fid > np.iinfo(np.int32).max):
+                raise CalibrationError(f"{where}: fibre_id: expected integers 0-{np.iinfo(np.int32).max} (-1 means "
+                                       f"'no fibre' to the decoder)")
             ids = fid.astype(np.int64)
             uniq, count = np.unique(ids, return_counts=True)
             if np.any(count > 1):
@@ -163,17 +254,26 @@ class CalibrationData:
                                    f"zero-length ray (leave an uncalibrated fibre out of fibre_id, or recalibrate)")
         wl = _array(d, "centre_wavelength_nm", (len(rays),), where) if d.get("centre_wavelength_nm") is not None \
             else None
+        low, high = WAVELENGTH_RANGE_NM
+        if wl is not None and np.any((wl < low) | (wl > high)):
+            bad = (wl < low) | (wl > high)
+            raise CalibrationError(f"{where}: centre_wavelength_nm: fibre {_fibre_list(ids[bad])}: expected "
+                                   f"{low:g}-{high:g} nm, got {_number_list(wl[bad])}")
         size = None
         if d.get("image_size_px") is not None:
             s = _array(d, "image_size_px", (2,), where)
+            if np.any(s != np.round(s)) or np.any(s < 1):
+                raise CalibrationError(f"{where}: image_size_px: expected [width, height], integers >= 1, "
+                                       f"got {s.tolist()}")
             size = (int(s[0]), int(s[1]))
+            _check_intrinsics_for(K, *size, where)
         rotation = _array(d, "projector_rotation", (3, 3), where) if d.get("projector_rotation") is not None else None
         quality = d.get("quality")
         if quality is not None and not isinstance(quality, dict):
             raise CalibrationError(f"{where}: quality: expected a JSON object, got {type(quality).__name__}")
         return cls(K=K, distortion=dist, projector_centre_mm=centre, ray_direction=rays / norm[:, None],
                    centre_wavelength_nm=wl, image_size_px=size, fibre_id=ids, quality=quality,
-                   projector_rotation=rotation)
+                   projector_rotation=rotation, source=where)
 
     def to_dict(self) -> dict:
         """The fields (module docstring), without header or quality: what ``from_dict`` reads back."""

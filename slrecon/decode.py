@@ -264,7 +264,8 @@ def decode_frame(frame, *, method: str = "ncut", filters: FilterSet | None = Non
                  calibration: Calibration | None = None, plane_z_mm: float = DEFAULT_PLANE_Z_MM,
                  identify_options: IdentifyOptions | None = None, **kwargs) -> DecodeResult:
     """Decode an slsim frame directory (or a FrameData). filters : default the frame record's filter
-    set; calibration : default the frame's. Scores against the frame's truth when it has one."""
+    set; calibration : default the frame's (either must fit the image's size: CalibrationError). Scores
+    against the frame's truth when it has one."""
     fd = frame if isinstance(frame, FrameData) else read_frame(frame)
     where = str(fd.path / "frame.json")
     cal_warnings = []
@@ -280,6 +281,7 @@ def decode_frame(frame, *, method: str = "ncut", filters: FilterSet | None = Non
         raise DecodeError(f"{filters.source or 'filters'}: {filters.n_channels} channels "
                           f"({', '.join(filters.names)}) but {fd.path / 'arrays.npz'}: {fd.source} has {C} "
                           f"({', '.join(fd.channels)})")
+    fd.check_calibration(calibration)
     if calibration.centre_wavelength_nm is None:
         raise DecodeError(f"{where}: calibration.centre_wavelength_nm: missing (needed for the reference colours)")
     reference = ReferencePattern.from_calibration(calibration, filters, plane_z_mm=plane_z_mm)

@@ -88,6 +88,16 @@ class FrameData:
     def calibration_dict(self) -> dict | None:
         return self.meta.get("calibration")
 
+    @property
+    def image_name(self) -> str:
+        """Where ``image`` comes from, for messages: ``FRAME/arrays.npz: image_dn`` or the image file."""
+        return str(self.path) if self.source == "file" else f"{self.path / 'arrays.npz'}: {self.source}"
+
+    def check_calibration(self, calibration: Calibration) -> None:
+        """CalibrationError unless ``calibration`` fits this image's size (CalibrationData.check_image_size)."""
+        height, width = self.image.shape[:2]
+        calibration.check_image_size(width, height, image=self.image_name)
+
 
 def calibration_from_meta(meta: dict, *, where: str = "frame.json") -> Calibration:
     """The frame's calibration (``frame.json``'s ``calibration``); CalibrationError when it is missing."""

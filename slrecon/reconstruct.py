@@ -224,6 +224,7 @@ def reconstruct_frame(frame, calibration: Calibration, *, method: str = "ncut", 
     fd = frame if isinstance(frame, FrameData) else read_frame(frame)
     summary = {"frame": str(fd.path), "spots": "truth" if truth_correspondences else f"decoder ({method})"}
     if truth_correspondences:
+        fd.check_calibration(calibration)  # (the decoder checks it otherwise)
         sp = (fd.truth or {}).get("spots") or {}
         if any(k not in sp for k in ("fibre_id", "u_px", "v_px", "status")):
             raise FrameFormatError(f"{fd.path / 'arrays.npz'}: spot_fibre_id/u_px/v_px/status: missing "

@@ -82,3 +82,46 @@ def test_an_8_bit_image_is_refused(frame, tmp_path, capsys, suffix):
     path16 = _write_image(tmp_path / f"image16{suffix}", image8.astype(np.uint16))
     assert main(["decode", str(path16), "--filters", "rgb", "--calib", str(calib), "--method", "fast", "--no-figure",
                  "--out", str(tmp_path / "out16")]) == 0
+
+
+# --- A2: a calibration no real camera has, or of another image size --------------------------------
+
+def _with(calib: dict, **changes) -> dict:
+    return {**json.loads(json.dumps(calib)), **changes}
+
+
+def _bad_calibrations(calib: dict) -> dict[str, tuple[dict, tuple[str, ...]]]:
+    """case -> (calibration dict, what the error line must say)."""
+    (fx, _, cx), (_, fy, cy), _ = calib["K"]
+    return {
+        "another image size": (_with(calib, image_size_px=[1024, 768]),
+                               ("image_size_px: (1024, 768) but the image is 320 x 240", "arrays.npz: image_dn")),
+        "zero focal length": (_with(calib, K=[[0.0, 0, cx], [0, 0.0, cy], [0, 0, 1]]),
+                              ("K: expected positive focal lengths",)),
+        "enormous focal length": (_with(calib, K=[[1e9, 0, cx], [0, 1e9, cy], [0, 0, 1]]),
+                                  ("K: focal length fx = 1e+09 px",)),
+        "principal point far outside": (_with(calib, K=[[fx, 0, 1e6], [0, fy, cy], [0, 0, 1]]),
+                                        ("K: principal point (1e+06, 119.5) px is far outside the 320 x 240 image",)),
+        "last row not 0 0 1": (_with(calib, K=[[fx, 0, cx], [0, fy, cy], [0, 0, 2]]),
+                               ("K: expected the form [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]",)),
+        "skew": (_with(calib, K=[[fx, 5.0, cx], [0, fy, cy], [0, 0, 1]]), ("no skew",)),
+        "non-finite K": (_with(calib, K=[[float("nan"), 0, cx], [0, fy, cy], [0, 0, 1]]),
+                         ("K: contains non-finite values",)),
+        "k1 = 1e10": (_with(calib, distortion=[1e10, 0, 0, 0, 0]), ("distortion[0] (k1): expected |k1| <= 100",)),
+        "a wavelength in mm": (_with(calib, centre_wavelength_nm=[w * 1e-6 for w in calib["centre_wavelength_nm"]]),
+                               ("centre_wavelength_nm: fibre 0, 1, 2", "expected 100-3000 nm")),
+    }
+
+
+@pytest.mark.parametrize("case", ["another image size", "zero focal length", "enormous focal length",
+                                  "principal point far outside", "last row not 0 0 1", "skew", "non-finite K",
+                                  "k1 = 1e10", "a wavelength in mm"])
+@pytest.mark.parametrize("command", [["decode", "--method", "fast"], ["reconstruct", "--method", "fast"],
+                                     ["reconstruct", "--truth-correspondences"]])
+def test_an_implausible_calibration_is_refused(frame, calib, tmp_path, capsys, case, command):
+    """Each gave "0 identified" (or every spot identified with the wrong camera) and exit 0."""
+    bad, needles = _bad_calibrations(calib)[case]
+    path = tmp_path / "calib.json"
+    path.write_text(json.dumps(bad))
+    _refused(capsys, [command[0], frame, *command[1:], "--calib", path, "--out", tmp_path / "out"], tmp_path / "out",
+             f"{path}: ", *needles)
