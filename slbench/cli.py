@@ -3,7 +3,8 @@
 ``slbench ablate ABLATION.toml --out ablation.json [--cache DIR] [--report report.md]`` and
 ``slbench report results.json --out report.md``.
 
-``compare`` prints what changed and exits 1 when a score dropped beyond its tolerance, 0 otherwise.
+``compare`` prints what changed and exits 1 when a score dropped beyond its tolerance, 0 otherwise
+(results of another suite, image size, cameras or decoders than the baseline's: an error, status 2).
 Bad input prints one line ``slbench: error: ...`` and exits with status 2.
 """
 from __future__ import annotations
@@ -81,7 +82,8 @@ def _compare(args) -> int:
         if not sep:
             raise ConfigError(f"--tolerance: expected METRIC=VALUE, got {item!r}")
         overrides[name.strip()] = value.strip()
-    changes = compare_results(load_results(args.results), load_results(args.baseline), overrides)
+    changes = compare_results(load_results(args.results), load_results(args.baseline), overrides,
+                              names=(str(args.results), str(args.baseline)))
     bad = regressed(changes)
     shown = [c for c in changes if c.status not in ("ok", "info")]
     if args.all or shown:

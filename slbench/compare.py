@@ -7,7 +7,10 @@ grows by more than its tolerance. A tolerance is absolute ("0.01": 1 percentage 
 "0.02": 0.02 mm) or relative ("10%"); a list of them ("0.02,10%") allows the larger. Tolerances:
 DEFAULT_TOLERANCES, then the baseline suite's ``[tolerance]`` table, then ``--tolerance``.
 A group or metric the baseline has and the results lack (or a finite value that became NaN) is a
-regression. Timings are shown but never gated (they depend on the machine); nor are surface
+regression. Results of another suite, image size, camera set or decoder set than the baseline's
+are not compared at all (``NotComparableError``): their groups would differ wholesale (every row
+MISSING) or, worse, match by name while measuring something else (a 640 x 480 run scored against a
+320 x 240 baseline). Timings are shown but never gated (they depend on the machine); nor are surface
 errors of a group whose baseline reconstructs fewer than MIN_SURFACE_POINTS points per frame (the
 statistics of a handful of points change with every point gained or lost).
 """
@@ -17,10 +20,12 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+from slbench.suite import camera_label
 from slio.validate import ConfigError, read_json
 
-__all__ = ["DEFAULT_TOLERANCES", "HIGHER_IS_BETTER", "MIN_SURFACE_POINTS", "Change", "parse_tolerance",
-           "tolerances", "compare_results", "regressed", "format_table", "load_results"]
+__all__ = ["DEFAULT_TOLERANCES", "HIGHER_IS_BETTER", "MIN_SURFACE_POINTS", "Change", "NotComparableError",
+           "parse_tolerance", "tolerances", "check_comparable", "compare_results", "regressed", "format_table",
+           "load_results"]
 
 DEFAULT_TOLERANCES = {
     "sen_d": "0.01", "pre_d": "0.01", "sen_i": "0.01", "pre_i": "0.01", "n_points": "2,5%",
@@ -49,6 +54,34 @@ class Change:
         if self.baseline is None or self.result is None:
             return None
         return self.result - self.baseline
+
+
+class NotComparableError(ConfigError):
+    """Results and a baseline of different suites, image sizes, cameras or decoders."""
+
+
+def _image_size(suite: dict) -> str:
+    w, h = suite.get("width_px"), suite.get("height_px")
+    return "the sensor's own" if w is None and h is None else f"{w} x {h}"
+
+
+def _setup(results: dict) -> dict[str, str]:
+    """What must be equal for two results to be compared: suite name, image size, cameras (by
+    slbench.suite.camera_label: a filter file's path differs between checkouts), decoders."""
+    suite = results.get("suite") or {}
+    return {"suite": repr(suite.get("name")), "image size": _image_size(suite),
+            "cameras": ", ".join(sorted(camera_label(c) for c in suite.get("cameras") or ())) or "none recorded",
+            "methods": ", ".join(sorted(suite.get("methods") or ())) or "none recorded"}
+
+
+def check_comparable(results: dict, baseline: dict, *, names: tuple[str, str] = ("results", "baseline")) -> None:
+    """NotComparableError naming every difference of ``_setup`` between results and baseline (their
+    file names ``names``, for the message): ``these results are not comparable: suite 'ci' vs 'heart'``."""
+    ours, theirs = _setup(results), _setup(baseline)
+    differ = [f"{key} {ours[key]} vs {theirs[key]}" for key in ours if ours[key] != theirs[key]]
+    if differ:
+        raise NotComparableError(f"{names[0]} vs {names[1]}: these results are not comparable: {'; '.join(differ)} "
+                                 f"(compare with a baseline of the same suite)")
 
 
 def parse_tolerance(text: str, *, where: str = "--tolerance") -> list[tuple[float, bool]]:
@@ -97,8 +130,11 @@ def _mean(agg: dict, group: str, metric: str) -> float | None:
     return None if v is None or not math.isfinite(v) else float(v)
 
 
-def compare_results(results: dict, baseline: dict, overrides: dict[str, str] | None = None) -> list[Change]:
-    """Every (group, metric) of the baseline compared with the results (module docstring)."""
+def compare_results(results: dict, baseline: dict, overrides: dict[str, str] | None = None, *,
+                    names: tuple[str, str] = ("results", "baseline")) -> list[Change]:
+    """Every (group, metric) of the baseline compared with the results (module docstring); first
+    ``check_comparable`` (``names``: the two files, for its message)."""
+    check_comparable(results, baseline, names=names)
     gates = tolerances(baseline, overrides)
     changes = []
     for group, metrics in baseline["aggregate"].items():
