@@ -64,11 +64,17 @@ class FrameCounter:
 
 def cache_name(scene: str, pose: str, camera: str, seed: int, spec) -> str:
     """The frame's cache directory name: readable parts, then 16 hex digits of the sha256 of its spec's
-    digest and slsim's version (a new slsim renders its frames anew)."""
+    digest and slsim's version (a new slsim renders its frames anew). The name is one path component,
+    not hidden, so the frame stays inside the cache whatever built the suite (load_suite checks the
+    names it reads: slbench.suite.check_name); ConfigError otherwise."""
     from importlib import metadata
 
     key = hashlib.sha256(f"{spec.digest} slsim {metadata.version('slsim')}".encode()).hexdigest()[:16]
-    return f"{scene}-{pose}-{camera}-s{seed}-{key}"
+    name = f"{scene}-{pose}-{camera}-s{seed}-{key}"
+    if name.startswith(".") or any(sep in name for sep in ("/", "\\", "\0")):
+        raise ConfigError(f"frame cache: {name!r}: a scene, pose or camera name with a path separator or a leading "
+                          f"dot would put the frame outside the cache")
+    return name
 
 
 def frame_spec_of(suite: Suite, scene: SceneSpec, pose: Pose, camera: str, seed: int):

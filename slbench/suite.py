@@ -32,7 +32,10 @@ A suite file::
     translate_mm = [0.0, 0.0, 0.0]      # applied after the rotation
     set = { "rig.projector_roll_deg" = 5.0 }          # per-pose overrides
 
-Every error names the file and the field (slio.validate.ConfigError).
+Every error names the file and the field (slio.validate.ConfigError). Scene and pose names name the
+frames' cache directories (slbench.run.cache_name): letters, digits, ``_``, ``-``, ``+`` and ``.``
+only (``+``: "dz+25"), no leading dot, at most 64 characters (``check_name``), so that no name
+reaches outside the cache.
 """
 from __future__ import annotations
 
@@ -46,9 +49,20 @@ from slio.errors import InputError
 from slio.validate import ConfigError, as_float, as_int, as_vector, check_keys, read_toml, typed_fields
 from slrecon.decode import DECODE_METHODS
 
-__all__ = ["Pose", "SceneSpec", "Suite", "load_suite", "suite_from_table", "apply_overrides", "camera_label"]
+__all__ = ["Pose", "SceneSpec", "Suite", "load_suite", "suite_from_table", "apply_overrides", "camera_label",
+           "check_name"]
 
 _TOKEN = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)((?:\[\d+\])*)")
+#: a scene or pose name: one path component that is neither hidden nor a parent (module docstring)
+_NAME = re.compile(r"[A-Za-z0-9_+-][A-Za-z0-9_.+-]{0,63}")
+
+
+def check_name(name: str, *, where: str) -> str:
+    """``name`` if it may name a cache directory (module docstring), else ConfigError naming ``where``."""
+    if not isinstance(name, str) or _NAME.fullmatch(name) is None:
+        raise ConfigError(f"{where}: expected a name of letters, digits, _, -, + and . (no leading dot, at most 64 "
+                          f"characters: it names the frames' cache directories), got {name!r}")
+    return name
 
 
 @dataclass(frozen=True)
@@ -194,7 +208,8 @@ def _pose(table: dict, *, source: str, field: str) -> Pose:
     vec = {k: as_vector(table[k], source=source, field=f"{field}.{k}", length=3)
            for k in ("rotate_deg", "center_mm", "translate_mm") if k in table}
     name = table.get("name", "_".join(f"{v:g}" for v in vec.get("rotate_deg", ())) or "as_is")
-    return Pose(name=str(name), overrides=_overrides(table.get("set", {}), source=source, field=f"{field}.set"), **vec)
+    check_name(name, where=f"{source}: {field}.name")
+    return Pose(name=name, overrides=_overrides(table.get("set", {}), source=source, field=f"{field}.set"), **vec)
 
 
 def _scene(table: dict, *, source: Path, field: str) -> SceneSpec:
@@ -217,7 +232,11 @@ def _scene(table: dict, *, source: Path, field: str) -> SceneSpec:
     for i, pose in enumerate(poses):  # validate every variant now, not an hour into the run
         scene_from_dict(apply_overrides(data, pose.overrides, source=src, field=f"{field}.pose[{i}].set"),
                         source=f"{path} (with {src}: {field}.pose[{i}])")
-    return SceneSpec(file=path, name=str(table.get("name", data.get("name", path.stem))), table=data, poses=poses)
+    if "name" in table:
+        name = check_name(table["name"], where=f"{src}: {field}.name")
+    else:  # the scene file's own name
+        name = check_name(data.get("name", path.stem), where=f"{path}: name (with {src}: {field}; or set {field}.name)")
+    return SceneSpec(file=path, name=name, table=data, poses=poses)
 
 
 def camera_label(spec: str) -> str:
