@@ -33,12 +33,12 @@ bench: $(STAMP)
 	$(PY) benchmarks/dataset_throughput.py
 	$(PY) benchmarks/gallery.py
 	$(VENV)/bin/slbench run benchmarks/suites/heart_phantom.toml --out benchmarks/results/slbench_heart_phantom.json \
-		--report benchmarks/results/slbench_heart_phantom.md
+		--report benchmarks/results/slbench_heart_phantom.md --force
 	$(VENV)/bin/slbench run benchmarks/suites/bowel.toml --out benchmarks/results/slbench_bowel.json \
-		--report benchmarks/results/slbench_bowel.md
+		--report benchmarks/results/slbench_bowel.md --force
 	$(PY) benchmarks/decode_tissue.py
 	$(VENV)/bin/slbench ablate benchmarks/ablations/heart.toml --out benchmarks/results/ablation_heart.json \
-		--report benchmarks/results/ablation_heart.md
+		--report benchmarks/results/ablation_heart.md --force
 
 clean:
 	rm -rf $(VENV) out

@@ -34,6 +34,7 @@ import numpy as np
 
 from slbench.run import FrameCounter, flat_metrics, run_suite
 from slbench.suite import Suite, apply_overrides, suite_from_table
+from slio.atomic import write_file_atomic
 from slio.errors import InputError
 from slio.validate import ConfigError, check_keys, read_toml
 
@@ -231,5 +232,5 @@ def write_ablation_report(results: dict, path: str | Path) -> Path:
         lines.append("")
     lines += ["## Configuration", "", "```json", json.dumps(a, indent=1), "```", "", "## Versions", "", "```json",
               json.dumps(results["versions"], indent=1), "```", ""]
-    path.write_text("\n".join(lines))
+    write_file_atomic(path, "\n".join(lines))
     return path

@@ -5,7 +5,9 @@
 
 ``compare`` prints what changed and exits 1 when a score dropped beyond its tolerance, 0 otherwise
 (results of another suite, image size, cameras or decoders than the baseline's: an error, status 2).
-Bad input prints one line ``slbench: error: ...`` and exits with status 2.
+Bad input prints one line ``slbench: error: ...`` and exits with status 2. ``--out`` and ``--report``
+are checked before any work: new, or with ``--force`` a results file (report) slbench wrote, in a
+writable directory.
 """
 from __future__ import annotations
 
@@ -15,7 +17,7 @@ import os
 import sys
 from pathlib import Path
 
-from slio.atomic import write_file_atomic
+from slio.atomic import check_output, write_file_atomic
 from slio.errors import run_command
 from slio.validate import ConfigError
 from slrecon.memory import retain_freed_memory
@@ -24,12 +26,50 @@ DEFAULT_CACHE = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) /
 
 
 def _add_run_outputs(parser: argparse.ArgumentParser, out_help: str) -> None:
-    """--out, --cache and --report: what ``run`` and ``ablate`` write and where their frames are cached."""
+    """--out, --cache, --report and --force: what ``run`` and ``ablate`` write and where their frames
+    are cached."""
     parser.add_argument("--out", type=Path, required=True, help=out_help)
     parser.add_argument("--cache", type=Path, default=DEFAULT_CACHE,
                         help=f"frame cache directory (default {DEFAULT_CACHE})")
     parser.add_argument("--report", type=Path, default=None,
                         help="also write a Markdown report (and its PNGs beside it)")
+    _add_force(parser)
+
+
+def _add_force(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--force", action="store_true",
+                        help="replace --out (and --report) if it exists: only an slbench results file or report")
+
+
+def _is_results_file(path: Path) -> bool:
+    """Whether ``path`` is a results file slbench wrote (run's or ablate's format): what --force replaces."""
+    from slbench.ablate import ABLATION_FORMAT
+    from slbench.run import RESULTS_FORMAT
+
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return False
+    return isinstance(data, dict) and data.get("format") in (RESULTS_FORMAT, ABLATION_FORMAT)
+
+
+def _is_report_file(path: Path) -> bool:
+    """Whether ``path`` is a report slbench wrote (its first line: "# slbench report" or "# slbench ablation")."""
+    try:
+        with path.open() as f:
+            first = f.readline()
+    except (OSError, UnicodeDecodeError):
+        return False
+    return first.startswith(("# slbench report", "# slbench ablation"))
+
+
+def _check_outputs(args) -> None:
+    """Before any work: --out (and --report) new, or with --force an slbench results file (report), and writable."""
+    if args.command != "report":
+        check_output(args.out, force=args.force, owned=_is_results_file, what="results file")
+    report = args.out if args.command == "report" else args.report
+    if report is not None:
+        check_output(report, force=args.force, owned=_is_report_file, what="report")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -51,6 +91,7 @@ def _parser() -> argparse.ArgumentParser:
     rp = sub.add_parser("report", help="write the Markdown report of a results JSON (slbench run or ablate)")
     rp.add_argument("results", type=Path)
     rp.add_argument("--out", type=Path, required=True, help="report.md (its PNG is written beside it)")
+    _add_force(rp)
     return parser
 
 
@@ -126,7 +167,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.command in ("run", "ablate"):
         retain_freed_memory()  # many frames decoded in one process (slrecon.memory)
     command = {"run": _run, "compare": _compare, "ablate": _ablate, "report": _report}[args.command]
-    return run_command("slbench", lambda: command(args))
+
+    def checked() -> int:
+        if args.command != "compare":
+            _check_outputs(args)
+        return command(args)
+
+    return run_command("slbench", checked)
 
 
 if __name__ == "__main__":

@@ -20,6 +20,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+from slbench.run import RESULTS_FORMAT
 from slbench.suite import camera_label
 from slio.validate import ConfigError, read_json
 
@@ -108,7 +109,7 @@ def load_results(path: str | Path) -> dict:
     """A results JSON written by ``slbench run``; ConfigError naming the file otherwise."""
     path = Path(path)
     data = read_json(path, not_found="results file not found")
-    if not isinstance(data, dict) or data.get("format") != "slbench-results/1" or \
+    if not isinstance(data, dict) or data.get("format") != RESULTS_FORMAT or \
             not isinstance(data.get("aggregate"), dict):
         raise ConfigError(f"{path}: format: expected an slbench results file (format slbench-results/1 with "
                           f"an aggregate table)")

@@ -18,6 +18,7 @@ import numpy as np
 
 from slbench.run import group_key
 from slbench.suite import camera_label
+from slio.atomic import write_file_atomic
 from slio.errors import InputError
 
 __all__ = ["PAPER_TABLE1", "PAPER_FIG5_TEXT", "table1_rows", "write_report", "plot_fig5", "plot_fig3",
@@ -271,5 +272,5 @@ def write_report(results: dict, path: str | Path) -> Path:
               "## Configuration", "", "```json",
               json.dumps(suite, indent=1), "```", "", "## Versions", "", "```json",
               json.dumps(results["versions"], indent=1), "```", ""]
-    path.write_text("\n".join(lines))
+    write_file_atomic(path, "\n".join(lines))
     return path

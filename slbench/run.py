@@ -33,7 +33,10 @@ from slio.progress import Progress, ProgressLine
 from slio.validate import ConfigError
 
 __all__ = ["frame_spec_of", "render_frame", "score_frame", "run_suite", "aggregate", "flat_metrics", "group_key",
-           "FLAT_METRICS", "FrameCounter", "cache_name"]
+           "FLAT_METRICS", "FrameCounter", "cache_name", "RESULTS_FORMAT"]
+
+#: the format of run_suite's results (a results file's "format")
+RESULTS_FORMAT = "slbench-results/1"
 
 #: Per-frame metrics that are aggregated and compared: name -> path in a decoder's result.
 FLAT_METRICS = {
@@ -227,7 +230,7 @@ def run_suite(suite: Suite, cache_dir: str | Path, *, progress: FrameCounter | N
                                    "decoders": score_frame(frame_dir, suite.methods, manual=suite.manual,
                                                            identify_options=suite.identify_options())})
                     progress(f"{scene.name}/{pose.name}/{cam_name}/s{seed}{' (cached)' if cached else ''}")
-    return json_ready({"format": "slbench-results/1", "suite": suite.to_dict(), "versions": package_versions(),
+    return json_ready({"format": RESULTS_FORMAT, "suite": suite.to_dict(), "versions": package_versions(),
                         "cache": str(cache),
                         "frames": frames, "aggregate": aggregate(frames),
                         "timings_s": {"total": time.perf_counter() - t0,

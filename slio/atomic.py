@@ -70,8 +70,16 @@ def check_output(out: str | Path, *, force: bool, owned: Callable[[Path], bool] 
         probe = tempfile.mkdtemp(prefix=f".{out.name}.check-", dir=parent)
         os.rmdir(probe)
     except OSError as exc:
-        raise OutputError(f"{out}: cannot write in {parent} ({exc.strerror or exc})") from None
+        raise OutputError(f"{out}: cannot write in {parent} ({_reason(exc, parent)})") from None
     return out
+
+
+def _reason(exc: OSError, directory: Path) -> str:
+    """Why ``directory`` cannot be written in: a file on its path (mkdir says only "File exists"), or the OS's words."""
+    blocker = next((p for p in (directory, *directory.parents) if p.exists()), None)
+    if blocker is not None and not blocker.is_dir():
+        return f"{blocker} is a file, not a directory"
+    return exc.strerror or str(exc)
 
 
 def write_file_atomic(path: str | Path, text: str) -> Path:

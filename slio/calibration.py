@@ -319,6 +319,16 @@ def simulated_calibration(*, image_size_px: tuple[int, int], K, distortion, proj
             "centre_wavelength_nm": np.asarray(centre_wavelength_nm).tolist()}
 
 
+def is_calibration_file(path) -> bool:
+    """Whether ``path`` is a calibration file this project wrote (a JSON object of format
+    "slrecon-calibration"): what ``--force`` may replace."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return False
+    return isinstance(data, dict) and data.get("format") == CALIBRATION_FORMAT
+
+
 def save_calibration(calibration: CalibrationData, path, *, created_by: str = "slrecon",
                      overwrite: bool = False) -> Path:
     """Write ``calibration`` as a calibration file (module docstring), atomically. The object is read

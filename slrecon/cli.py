@@ -12,7 +12,10 @@ linear values: an 8-bit image is refused, being a gamma-encoded display image)
 records neither, so it needs ``--filters`` and ``--calib``; ``--black-level`` is subtracted from it
 (default 0; a frame records its own). Writes DIR/spots.csv, DIR/decode.json (with the paper's
 detection and identification metrics when the frame has truth) and DIR/decode.png, atomically.
-Bad input prints one line ``slrecon: error: <file>: <field>: ...`` and exits with 2.
+Bad input prints one line ``slrecon: error: <file>: <field>: ...`` and exits with 2. Every command
+checks its ``--out`` before any work: new, or with ``--force`` an output of the same kind this
+project wrote (a decode, a reconstruction, a calibration file; never another file or directory),
+in a writable directory.
 ``--method`` (of every command) is a decoder of slrecon.decode.DECODE_METHODS.
 
     slrecon calibrate TARGET... --out CALIB.json [--board COLSxROWS --square-mm S [--hollow-fraction H]]
@@ -50,15 +53,16 @@ import sys
 import warnings
 from pathlib import Path
 
-from slio.errors import InputError, OutputExistsError, run_command
+from slio.atomic import check_output
+from slio.errors import InputError, run_command
 from slio.filters import load_filter_set
 from slrecon.calibrate import (CameraCalibrationOptions, Checkerboard, ProjectorCalibrationOptions, calibrate_frames,
                                truth_calibration)
 from slrecon.decode import DECODE_METHODS, decode_frame
-from slrecon.geometry import load_calibration, save_calibration
+from slrecon.geometry import is_calibration_file, load_calibration, save_calibration
 from slrecon.inputs import IMAGE_SUFFIXES, read_frame, read_image
-from slrecon.outputs import write_outputs
-from slrecon.reconstruct import ReconstructOptions, reconstruct_frame, write_reconstruction
+from slrecon.outputs import is_decode_dir, write_outputs
+from slrecon.reconstruct import ReconstructOptions, is_reconstruction_dir, reconstruct_frame, write_reconstruction
 
 __all__ = ["main", "build_parser"]
 
@@ -238,14 +242,18 @@ def _truth_calib(args) -> str:
 
 
 COMMANDS = {"decode": _decode, "calibrate": _calibrate, "reconstruct": _reconstruct, "truth-calib": _truth_calib}
+#: each command's --out: what ``--force`` may replace (a predicate) and its name for the message
+OUTPUTS = {"decode": (is_decode_dir, "decode directory"), "calibrate": (is_calibration_file, "calibration file"),
+           "reconstruct": (is_reconstruction_dir, "reconstruction directory"),
+           "truth-calib": (is_calibration_file, "calibration file")}
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
 
     def command() -> int:
-        if args.out.exists() and not args.force:
-            raise OutputExistsError(f"{args.out}: already exists (use --force to replace it)")
+        owned, what = OUTPUTS[args.command]
+        check_output(args.out, force=args.force, owned=owned, what=what)  # before any work
         print(COMMANDS[args.command](args))
         return 0
 

@@ -20,10 +20,11 @@ import weakref
 import cv2
 import numpy as np
 
-from slio.calibration import CalibrationData, CalibrationError, save_calibration
+from slio.calibration import CalibrationData, CalibrationError, is_calibration_file, save_calibration
 from slrecon._geometry_kernels import polyline_distance
 
-__all__ = ["Calibration", "CalibrationError", "DEFAULT_Z_RANGE_MM", "load_calibration", "save_calibration"]
+__all__ = ["Calibration", "CalibrationError", "DEFAULT_Z_RANGE_MM", "load_calibration", "save_calibration",
+           "is_calibration_file"]
 
 #: Depth range (camera z, mm) over which fibre rays are projected for the epipolar test: an
 #: endoscope's working range around the 100 mm working distance, wide enough for the sphere

@@ -24,7 +24,7 @@ from slrecon.decode import DecodeResult
 from slrecon.figures import plot_decode
 from slrecon.identify import STAGES
 
-__all__ = ["spots_csv", "decode_summary", "write_outputs"]
+__all__ = ["spots_csv", "decode_summary", "write_outputs", "is_decode_dir"]
 
 
 def spots_csv(res: DecodeResult) -> str:
@@ -69,3 +69,13 @@ def write_outputs(res: DecodeResult, out_dir, *, figure: bool = True) -> Path:
             plot_decode(res, tmp / "decode.png")
 
     return write_dir_atomic(out_dir, writer, overwrite=True)
+
+
+def is_decode_dir(path) -> bool:
+    """Whether ``path`` is a decode directory this project wrote (its decode.json a JSON object with
+    ``method`` and ``n_spots``): what ``--force`` may replace."""
+    try:
+        summary = json.loads((Path(path) / "decode.json").read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return False
+    return isinstance(summary, dict) and "method" in summary and "n_spots" in summary

@@ -43,7 +43,7 @@ from slrecon.reference import DEFAULT_PLANE_Z_MM
 
 __all__ = ["ReconstructOptions", "Reconstruction", "SurfaceErrorStats", "REJECT_REASONS", "triangulate_spots",
            "surface_mesh", "ply_text", "points_csv", "surface_distances", "surface_error", "surface_error_of",
-           "reconstruct_frame", "write_reconstruction"]
+           "reconstruct_frame", "write_reconstruction", "is_reconstruction_dir"]
 
 #: Why a spot gave no point (``Reconstruction.rejected_reason`` values).
 REJECT_REASONS = ("no_fibre", "unknown_fibre", "residual", "behind")
@@ -263,3 +263,13 @@ def write_reconstruction(rec: Reconstruction, out_dir, *, summary: dict | None =
         (tmp / "reconstruct.json").write_text(json.dumps(s, indent=1) + "\n")
 
     return write_dir_atomic(out_dir, writer, overwrite=overwrite)
+
+
+def is_reconstruction_dir(path) -> bool:
+    """Whether ``path`` is a reconstruction directory this project wrote (its reconstruct.json a JSON
+    object with ``n_points``): what ``--force`` may replace."""
+    try:
+        summary = json.loads((Path(path) / "reconstruct.json").read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return False
+    return isinstance(summary, dict) and "n_points" in summary

@@ -105,3 +105,64 @@ def test_the_cache_path_stays_inside_the_cache_whatever_built_the_suite():
     for scene, pose in (("../../x", "as_is"), ("plane", "a/b"), (".x", "as_is"), ("plane", "a\\b")):
         with pytest.raises(ConfigError, match="would put the frame outside the cache"):
             cache_name(scene, pose, "rgb", 0, spec)
+
+
+# --- A5: outputs checked before the work -------------------------------------------------------------
+
+def _no_running(monkeypatch):
+    """Make running a suite a test failure: an output problem must be found before the work."""
+    import slbench.ablate
+    import slbench.run
+
+    def run(*args, **kwargs):
+        raise AssertionError("ran before the output was checked")
+
+    monkeypatch.setattr(slbench.run, "run_suite", run)
+    monkeypatch.setattr(slbench.ablate, "run_ablation", run)
+
+
+def _results_file(path: Path) -> Path:
+    path.write_text(json.dumps(_results()))
+    return path
+
+
+@pytest.mark.parametrize("command", ["run", "ablate", "report"])
+def test_an_unwritable_output_is_an_error_before_any_work(tmp_path, capsys, monkeypatch, command):
+    """``slbench report --out`` under a file was a traceback (exit 70); run wrote its output after the run."""
+    _no_running(monkeypatch)
+    (tmp_path / "a_file").write_text("in the way\n")
+    out = tmp_path / "a_file" / "out"
+    source = {"run": REPO / "benchmarks" / "suites" / "ci.toml", "ablate": REPO / "benchmarks" / "ablations" /
+              "heart.toml", "report": _results_file(tmp_path / "results.json")}[command]
+    _refused(capsys, [command, source, "--out", out], f"{out}: cannot write in {out.parent} ({out.parent} is a file")
+    if command != "report":
+        _refused(capsys, [command, source, "--out", tmp_path / "r.json", "--report", out], f"{out}: cannot write in",
+                 nothing_at=(tmp_path / "r.json",))
+
+
+@pytest.mark.parametrize("option", ["--out", "--report"])
+def test_force_replaces_only_slbench_outputs(tmp_path, capsys, monkeypatch, option):
+    """--out overwrote whatever was there (a baseline given by mistake included): now an existing output
+    needs --force, which replaces only a results file (report) slbench wrote."""
+    _no_running(monkeypatch)
+    suite = REPO / "benchmarks" / "suites" / "ci.toml"
+    foreign = tmp_path / "notes.md"
+    foreign.write_text("# my notes\n")
+    argv = ["run", suite, "--out", foreign] if option == "--out" else ["run", suite, "--out", tmp_path / "r.json",
+                                                                        "--report", foreign]
+    _refused(capsys, argv, f"{foreign}: already exists (use --force to replace it)", nothing_at=(tmp_path / "r.json",))
+    what = "results file" if option == "--out" else "report"
+    _refused(capsys, [*argv, "--force"], f"{foreign}: exists and is not a {what} this project wrote",
+             nothing_at=(tmp_path / "r.json",))
+    assert foreign.read_text() == "# my notes\n"
+
+
+def test_force_replaces_a_report_of_slbench(tmp_path, capsys):
+    baseline = REPO / "benchmarks" / "suites" / "ci_baseline.json"
+    report = tmp_path / "report.md"
+    assert main(["report", str(baseline), "--out", str(report)]) == 0
+    assert main(["report", str(baseline), "--out", str(report)]) == 2
+    assert f"{report}: already exists (use --force to replace it)" in capsys.readouterr().err
+    report.write_text(report.read_text().replace("suite `ci`", "suite `ci` (old)"))
+    assert main(["report", str(baseline), "--out", str(report), "--force"]) == 0
+    assert "(old)" not in report.read_text()

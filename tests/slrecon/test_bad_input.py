@@ -125,3 +125,82 @@ def test_an_implausible_calibration_is_refused(frame, calib, tmp_path, capsys, c
     path.write_text(json.dumps(bad))
     _refused(capsys, [command[0], frame, *command[1:], "--calib", path, "--out", tmp_path / "out"], tmp_path / "out",
              f"{path}: ", *needles)
+
+
+# --- A5: outputs checked before the work -------------------------------------------------------------
+
+def _no_decoding(monkeypatch):
+    """Make any decode a test failure: an output problem must be found before the work."""
+    import slrecon.cli
+
+    def decode(*args, **kwargs):
+        raise AssertionError("decoded before the output was checked")
+
+    monkeypatch.setattr(slrecon.cli, "decode_frame", decode)
+    monkeypatch.setattr(slrecon.cli, "reconstruct_frame", decode)
+    monkeypatch.setattr(slrecon.cli, "calibrate_frames", decode)
+
+
+def _commands(frame: Path, out: Path) -> dict[str, list]:
+    return {"decode": ["decode", frame, "--out", out], "reconstruct": ["reconstruct", frame, "--calib",
+                                                                        frame / "frame.json", "--out", out],
+            "calibrate": ["calibrate", frame, "--out", out], "truth-calib": ["truth-calib", frame, "--out", out]}
+
+
+COMMANDS = ("decode", "reconstruct", "calibrate", "truth-calib")
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_an_unwritable_out_is_an_error_before_any_work(frame, tmp_path, capsys, monkeypatch, command):
+    _no_decoding(monkeypatch)
+    (tmp_path / "a_file").write_text("in the way\n")
+    out = tmp_path / "a_file" / "out"
+    code = main([str(a) for a in _commands(frame, out)[command]])
+    line = capsys.readouterr().err.strip()
+    assert code == 2 and line == f"slrecon: error: {out}: cannot write in {out.parent} ({out.parent} is a file, not a " \
+                                  f"directory)"
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_a_read_only_directory_is_an_error_before_any_work(frame, tmp_path, capsys, monkeypatch, command):
+    """(The tests may run as root, for whom no directory is read-only: the probe is made to fail.)"""
+    import tempfile
+
+    def read_only(*args, **kwargs):
+        raise PermissionError(13, "Permission denied")
+
+    _no_decoding(monkeypatch)
+    monkeypatch.setattr(tempfile, "mkdtemp", read_only)
+    out = tmp_path / "out"
+    _refused(capsys, _commands(frame, out)[command], out, f"{out}: cannot write in {tmp_path} (Permission denied)")
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_force_replaces_only_what_this_project_wrote(frame, tmp_path, capsys, monkeypatch, command):
+    """--force replaced any directory or file (a user's data directory given as --out by mistake)."""
+    _no_decoding(monkeypatch)
+    if command in ("calibrate", "truth-calib"):
+        foreign = kept = tmp_path / "notes.json"
+    else:
+        foreign = tmp_path / "data"
+        foreign.mkdir()
+        kept = foreign / "decode.json"  # the name alone does not make it a decode
+    kept.write_text('{"mine": true}\n')
+    what = {"decode": "decode directory", "reconstruct": "reconstruction directory"}.get(command, "calibration file")
+    code = main([str(a) for a in [*_commands(frame, foreign)[command], "--force"]])
+    line = capsys.readouterr().err.strip()
+    assert code == 2 and line == f"slrecon: error: {foreign}: exists and is not a {what} this project wrote: --force " \
+                                  f"replaces only those (remove it yourself, or choose another --out)"
+    assert kept.read_text() == '{"mine": true}\n'
+    code = main([str(a) for a in _commands(frame, foreign)[command]])  # and without --force: it exists
+    assert code == 2 and "already exists (use --force to replace it)" in capsys.readouterr().err
+
+
+def test_force_replaces_a_decode_and_a_calibration_of_this_project(frame, tmp_path, capsys):
+    out, calib = tmp_path / "dec", tmp_path / "calib.json"
+    for _ in range(2):
+        assert main(["decode", str(frame), "--method", "fast", "--no-figure", "--out", str(out), "--force"]) == 0
+        assert main(["truth-calib", str(frame), "--out", str(calib), "--force"]) == 0
+        assert main(["reconstruct", str(frame), "--calib", str(calib), "--truth-correspondences", "--no-mesh",
+                     "--out", str(tmp_path / "rec"), "--force"]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["calib.json", "dec", "rec"]
