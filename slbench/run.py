@@ -28,6 +28,7 @@ import numpy as np
 from slbench.score import metrics_dict, surface_scores
 from slbench.suite import Pose, SceneSpec, Suite, apply_overrides, camera_label
 from slio.errors import InputError
+from slio.frame import FrameFormatError
 from slio.jsonable import json_ready
 from slio.progress import Progress, ProgressLine
 from slio.validate import ConfigError
@@ -138,15 +139,14 @@ def score_frame(frame_dir: Path, methods, *, manual: bool = True, identify_optio
     a decoder method's entry also has "wavelengths" (``_wavelengths``) and surface "points" (per-point
     error after ICP, slbench.score.surface_scores).
     identify_options : slrecon.identify.IdentifyOptions for the decoder (None: its defaults)."""
-    import trimesh
-
     from slrecon.calibrate import truth_calibration
     from slrecon.decode import decode_frame
     from slrecon.inputs import read_frame
+    from slrecon.reconstruct import load_mesh
 
     fd = read_frame(frame_dir)
     calibration = truth_calibration(frame_dir)
-    mesh = trimesh.load(frame_dir / "scene.ply", force="mesh")
+    mesh = load_mesh(frame_dir / "scene.ply")
     out = {}
     for method in methods:
         t0 = time.perf_counter()
@@ -225,10 +225,17 @@ def run_suite(suite: Suite, cache_dir: str | Path, *, progress: FrameCounter | N
                     frame_dir = cache / cache_name(scene.name, pose.name, cam_name, seed, spec)
                     cached = (frame_dir / "frame.json").is_file()
                     render_s = 0.0 if cached else render_frame(spec, frame_dir)
+                    try:
+                        decoders = score_frame(frame_dir, suite.methods, manual=suite.manual,
+                                               identify_options=suite.identify_options())
+                    except FrameFormatError as exc:
+                        if not cached:
+                            raise
+                        raise FrameFormatError(f"{exc}: a damaged frame in the cache (remove {frame_dir.name} "
+                                               f"and it is rendered again)") from None
                     frames.append({"scene": scene.name, "pose": pose.name, "camera": camera, "seed": seed,
                                    "frame": frame_dir.name, "cached": cached, "render_s": render_s,
-                                   "decoders": score_frame(frame_dir, suite.methods, manual=suite.manual,
-                                                           identify_options=suite.identify_options())})
+                                   "decoders": decoders})
                     progress(f"{scene.name}/{pose.name}/{cam_name}/s{seed}{' (cached)' if cached else ''}")
     return json_ready({"format": RESULTS_FORMAT, "suite": suite.to_dict(), "versions": package_versions(),
                         "cache": str(cache),

@@ -42,7 +42,7 @@ from slrecon.inputs import FrameData, FrameFormatError, read_frame
 from slrecon.reference import DEFAULT_PLANE_Z_MM
 
 __all__ = ["ReconstructOptions", "Reconstruction", "SurfaceErrorStats", "REJECT_REASONS", "triangulate_spots",
-           "surface_mesh", "ply_text", "points_csv", "surface_distances", "surface_error", "surface_error_of",
+           "surface_mesh", "ply_text", "points_csv", "load_mesh", "surface_distances", "surface_error", "surface_error_of",
            "reconstruct_frame", "write_reconstruction", "is_reconstruction_dir"]
 
 #: Why a spot gave no point (``Reconstruction.rejected_reason`` values).
@@ -182,12 +182,26 @@ def points_csv(rec: Reconstruction) -> str:
     return buf.getvalue()
 
 
-def surface_distances(points_mm, mesh) -> np.ndarray:
-    """(N,) distance mm of each of points_mm (N, 3) to a trimesh.Trimesh (or a mesh file path)
-    (trimesh.proximity.closest_point)."""
+def load_mesh(path):
+    """A mesh file (a frame's ``scene.ply``) as a trimesh.Trimesh with faces; FrameFormatError naming
+    the file when it cannot be read (truncated, not a mesh, no triangles)."""
     import trimesh
 
-    m = trimesh.load(mesh, force="mesh") if isinstance(mesh, (str, Path)) else mesh
+    try:
+        mesh = trimesh.load(path, force="mesh")
+    except Exception as exc:  # trimesh's parsers raise IndexError, ValueError, KeyError ... on a damaged file
+        raise FrameFormatError(f"{path}: not a readable mesh ({type(exc).__name__}: {exc})") from None
+    if not len(getattr(mesh, "faces", ())):
+        raise FrameFormatError(f"{path}: not a readable mesh (no triangles)")
+    return mesh
+
+
+def surface_distances(points_mm, mesh) -> np.ndarray:
+    """(N,) distance mm of each of points_mm (N, 3) to a trimesh.Trimesh (or a mesh file path, read by
+    ``load_mesh``) (trimesh.proximity.closest_point)."""
+    import trimesh
+
+    m = load_mesh(mesh) if isinstance(mesh, (str, Path)) else mesh
     p = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
     return trimesh.proximity.closest_point(m, p)[1] if len(p) else np.zeros(0)
 

@@ -1,5 +1,8 @@
-"""Shared fixtures: the Mitsuba variant (once per session) and small rendered frames."""
+"""Shared fixtures: the Mitsuba variant (once per session) and small rendered frames; damaged archives."""
 from __future__ import annotations
+
+import zipfile
+from pathlib import Path
 
 import pytest
 
@@ -21,6 +24,22 @@ def spec_of(scene, camera, filter_set, settings, *, projector=None, sensor=None,
 
     return FrameSpec(scene=scene.record, camera=camera, filter_set=filter_set.record, render=settings, sensor=sensor,
                      **({} if projector is None else {"probe": projector.config}), **fields)
+
+
+def damage_npz(npz: Path, how: str, member: str | None = None) -> None:
+    """Damage an .npz archive in place: "truncated" (its second half cut off, as by a full disk or an
+    interrupted copy) or "corrupted" (64 bytes inside ``member``'s compressed data inverted, as by a bad
+    disk block: the archive opens, that member fails to inflate or its CRC does not match)."""
+    data = bytearray(npz.read_bytes())
+    if how == "truncated":
+        npz.write_bytes(bytes(data[:len(data) // 2]))
+        return
+    with zipfile.ZipFile(npz) as archive:
+        info = archive.getinfo(f"{member}.npy")
+    start = info.header_offset + 30 + len(info.filename.encode()) + len(info.extra) + 200  # past the local header
+    assert start + 64 < info.header_offset + info.compress_size
+    data[start:start + 64] = bytes(b ^ 0xFF for b in data[start:start + 64])
+    npz.write_bytes(bytes(data))
 
 
 def plane_scene(*, tilt_deg: float = 0.0, z_mm: float = 100.0, albedo: float = 0.8):

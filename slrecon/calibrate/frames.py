@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from slio.frame import FrameDirectory
 from slrecon.calibrate.camera import (CalibrationInputError, CalibrationWarning, CameraCalibrationOptions,
                                       Checkerboard, calibrate_camera)
 from slrecon.calibrate.projector import (PoseSpots, ProjectorCalibrationOptions, calibrate_projector,
@@ -78,17 +79,15 @@ def _white_image(frame_dir: Path) -> tuple[np.ndarray, dict]:
     if sub.is_dir():
         fd = read_frame(sub, with_truth=False)
         return fd.image, fd.meta
-    meta_path, npz_path = frame_dir / "frame.json", frame_dir / "arrays.npz"
-    fd = read_frame(frame_dir, with_truth=False)  # checks the frame's format
-    with np.load(npz_path, allow_pickle=False) as arrays:
-        if "white_image_dn" in arrays.files:
-            black = ((fd.meta.get("record") or {}).get("sensor") or {}).get("black_level_dn", 0.0)
-            return arrays["white_image_dn"].astype(np.float32) - np.float32(black), fd.meta
-        if "white_image" in arrays.files:
-            return arrays["white_image"].astype(np.float32), fd.meta
-    raise FrameFormatError(f"{npz_path}: white_image: missing (a calibration pose needs a white-light image: arrays "
-                         f"white_image_dn or white_image (slsim render --white-image), or white/ and sl/ frame "
-                         f"directories in {frame_dir}; see {meta_path.name})")
+    with FrameDirectory(frame_dir) as fd:  # a damaged archive or member: FrameFormatError naming it
+        if fd.has("white_image_dn"):
+            black = (fd.record.get("sensor") or {}).get("black_level_dn", 0.0)
+            return fd.array("white_image_dn").astype(np.float32) - np.float32(black), fd.meta
+        if fd.has("white_image"):
+            return fd.array("white_image").astype(np.float32), fd.meta
+    raise FrameFormatError(f"{fd.npz_path}: white_image: missing (a calibration pose needs a white-light image: "
+                           f"arrays white_image_dn or white_image (slsim render --white-image), or white/ and sl/ "
+                           f"frame directories in {frame_dir}; see {fd.meta_path.name})")
 
 
 def _sl_frame(frame_dir: Path) -> Path | None:

@@ -4,11 +4,13 @@ status 2, and nothing written (no output, no hidden partial sibling), in-process
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import pytest
 
 from slbench.cli import main
+from tests.conftest import damage_npz
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -166,3 +168,29 @@ def test_force_replaces_a_report_of_slbench(tmp_path, capsys):
     report.write_text(report.read_text().replace("suite `ci`", "suite `ci` (old)"))
     assert main(["report", str(baseline), "--out", str(report), "--force"]) == 0
     assert "(old)" not in report.read_text()
+
+
+# --- A6: a damaged frame in the cache ------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def cached_suite(tmp_path_factory) -> tuple[Path, Path]:
+    """(a one-frame suite file, a cache holding its frame): 32 x 24, noise-free, 1 spp."""
+    d = tmp_path_factory.mktemp("cached_suite")
+    (d / "suite.toml").write_text(SUITE.format(scene=REPO / "scenes" / "plane.toml"))
+    assert main(["run", str(d / "suite.toml"), "--cache", str(d / "cache"), "--out", str(d / "results.json")]) == 0
+    return d / "suite.toml", d / "cache"
+
+
+@pytest.mark.parametrize("how", ["truncated", "corrupted"])
+def test_a_damaged_cached_frame_is_one_error_line_naming_it(cached_suite, tmp_path, capsys, how):
+    suite, good = cached_suite
+    cache = tmp_path / "cache"
+    shutil.copytree(good, cache)
+    (frame,) = cache.iterdir()
+    damage_npz(frame / "arrays.npz", how, "image")
+    needle = "not a readable npz archive" if how == "truncated" else "image: unreadable"
+    _refused(capsys, ["run", suite, "--cache", cache, "--out", tmp_path / "results.json"],
+             f"{frame / 'arrays.npz'}: {needle}", f"a damaged frame in the cache (remove {frame.name} and it is "
+             f"rendered again)", nothing_at=(tmp_path / "results.json",))
+    shutil.rmtree(frame)  # as the message says
+    assert main(["run", str(suite), "--cache", str(cache), "--out", str(tmp_path / "results.json")]) == 0

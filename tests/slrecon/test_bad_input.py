@@ -17,16 +17,18 @@ import numpy as np
 import pytest
 
 from slrecon.cli import main
+from tests.conftest import damage_npz
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
 def frame(tmp_path_factory) -> Path:
-    """A 320 x 240 RGB plane frame through the icx204_endoscope sensor (image_dn uint16)."""
+    """A 320 x 240 RGB plane frame through the icx204_endoscope sensor (image_dn uint16), with a
+    white-light image (white_image_dn: a calibration pose's)."""
     out = tmp_path_factory.mktemp("bad_input") / "frame"
     subprocess.run([sys.executable, "-m", "slsim.cli", "render", str(ROOT / "scenes" / "plane.toml"), "--camera", "rgb",
-                    "--sensor", "icx204_endoscope", "--width", "320", "--height", "240", "--spp", "1",
+                    "--sensor", "icx204_endoscope", "--width", "320", "--height", "240", "--spp", "1", "--white-image",
                     "--out", str(out)], check=True, cwd=ROOT, capture_output=True)
     return out
 
@@ -204,3 +206,47 @@ def test_force_replaces_a_decode_and_a_calibration_of_this_project(frame, tmp_pa
         assert main(["reconstruct", str(frame), "--calib", str(calib), "--truth-correspondences", "--no-mesh",
                      "--out", str(tmp_path / "rec"), "--force"]) == 0
     assert sorted(p.name for p in tmp_path.iterdir()) == ["calib.json", "dec", "rec"]
+
+
+# --- A6: a damaged frame directory ---------------------------------------------------------------------
+
+@pytest.mark.parametrize("how", ["truncated", "corrupted"])
+@pytest.mark.parametrize("command, member", [("decode", "image_dn"), ("reconstruct", "image_dn"),
+                                             ("calibrate", "white_image_dn")])
+def test_a_damaged_arrays_npz_is_one_error_line_naming_it(frame, tmp_path, capsys, how, command, member):
+    """Every command that reads a frame's arrays names the archive (and the member it could not read);
+    calibrate read the white-light image with np.load, and a corrupted member was a zlib traceback."""
+    damaged = tmp_path / "damaged"
+    shutil.copytree(frame, damaged)
+    damage_npz(damaged / "arrays.npz", how, member)
+    out = tmp_path / ("out.json" if command == "calibrate" else "out")
+    argv = {"decode": ["decode", damaged, "--method", "fast"],
+            "reconstruct": ["reconstruct", damaged, "--calib", frame / "frame.json", "--method", "fast"],
+            "calibrate": ["calibrate", damaged, "--method", "fast"]}[command]
+    needle = "not a readable npz archive" if how == "truncated" else f"{member}: unreadable"
+    _refused(capsys, [*argv, "--out", out], out, f"{damaged / 'arrays.npz'}: {needle}")
+
+
+def test_truth_calib_reads_frame_json_alone(frame, tmp_path, capsys):
+    """truth-calib writes frame.json's calibration: a damaged arrays.npz does not concern it, a damaged
+    frame.json is one error line naming it."""
+    damaged = tmp_path / "damaged"
+    shutil.copytree(frame, damaged)
+    damage_npz(damaged / "arrays.npz", "truncated")
+    assert main(["truth-calib", str(damaged), "--out", str(tmp_path / "calib.json")]) == 0
+    assert json.loads((tmp_path / "calib.json").read_text())["K"] == json.loads((frame / "frame.json").read_text())[
+        "calibration"]["K"]
+    text = (damaged / "frame.json").read_text()
+    (damaged / "frame.json").write_text(text[:len(text) // 2])
+    _refused(capsys, ["truth-calib", damaged, "--out", tmp_path / "out.json"], tmp_path / "out.json",
+             f"{damaged / 'frame.json'}: not valid JSON")
+
+
+def test_a_damaged_scene_mesh_is_one_error_line_naming_it(frame, tmp_path, capsys):
+    """reconstruct scores against the frame's scene.ply: a truncated one was an IndexError traceback."""
+    damaged = tmp_path / "damaged"
+    shutil.copytree(frame, damaged)
+    mesh = (damaged / "scene.ply").read_bytes()
+    (damaged / "scene.ply").write_bytes(mesh[:len(mesh) // 2])
+    _refused(capsys, ["reconstruct", damaged, "--calib", frame / "frame.json", "--truth-correspondences",
+                      "--out", tmp_path / "out"], tmp_path / "out", f"{damaged / 'scene.ply'}: not a readable mesh")
