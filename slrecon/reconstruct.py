@@ -42,8 +42,8 @@ from slrecon.inputs import FrameData, FrameFormatError, read_frame
 from slrecon.reference import DEFAULT_PLANE_Z_MM
 
 __all__ = ["ReconstructOptions", "Reconstruction", "SurfaceErrorStats", "REJECT_REASONS", "triangulate_spots",
-           "surface_mesh", "ply_text", "points_csv", "load_mesh", "surface_distances", "surface_error", "surface_error_of",
-           "reconstruct_frame", "write_reconstruction", "is_reconstruction_dir"]
+           "surface_mesh", "ply_text", "points_csv", "load_mesh", "surface_distances", "surface_error",
+           "surface_error_of", "reconstruct_frame", "write_reconstruction", "is_reconstruction_dir"]
 
 #: Why a spot gave no point (``Reconstruction.rejected_reason`` values).
 REJECT_REASONS = ("no_fibre", "unknown_fibre", "residual", "behind")

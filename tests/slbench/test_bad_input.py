@@ -79,7 +79,8 @@ def test_a_name_that_leaves_the_cache_is_refused_at_load(tmp_path, capsys, where
     suite.write_text(SUITE.format(scene=REPO / "scenes" / "plane.toml") + table)
     cache = tmp_path / "a" / "b" / "cache"
     _refused(capsys, ["run", suite, "--cache", cache, "--out", tmp_path / "results.json"],
-             f"{suite}: {where}: expected a name of letters, digits, _, -, + and .", nothing_at=(tmp_path / "results.json",))
+             f"{suite}: {where}: expected a name of letters, digits, _, -, + and .",
+             nothing_at=(tmp_path / "results.json",))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["suite.toml"]
 
 

@@ -159,8 +159,8 @@ def test_an_unwritable_out_is_an_error_before_any_work(frame, tmp_path, capsys, 
     out = tmp_path / "a_file" / "out"
     code = main([str(a) for a in _commands(frame, out)[command]])
     line = capsys.readouterr().err.strip()
-    assert code == 2 and line == f"slrecon: error: {out}: cannot write in {out.parent} ({out.parent} is a file, not a " \
-                                  f"directory)"
+    assert code == 2 and line == f"slrecon: error: {out}: cannot write in {out.parent} ({out.parent} is a file, " \
+                                  f"not a directory)"
 
 
 @pytest.mark.parametrize("command", COMMANDS)
