@@ -56,8 +56,9 @@ from pathlib import Path
 from slio.atomic import check_output
 from slio.errors import InputError, run_command
 from slio.filters import load_filter_set
-from slrecon.calibrate import (CameraCalibrationOptions, Checkerboard, ProjectorCalibrationOptions, calibrate_frames,
-                               truth_calibration)
+from slio.validate import ConfigError, as_float
+from slrecon.calibrate import (CalibrationInputError, CameraCalibrationOptions, Checkerboard,
+                               ProjectorCalibrationOptions, calibrate_frames, truth_calibration)
 from slrecon.decode import DECODE_METHODS, decode_frame
 from slrecon.geometry import is_calibration_file, load_calibration, save_calibration
 from slrecon.inputs import IMAGE_SUFFIXES, read_frame, read_image
@@ -149,9 +150,31 @@ def _fmt(x: float) -> str:
     return "n/a" if x != x else f"{100 * x:.1f} %"
 
 
+def _positive(args, option: str) -> None:
+    """ConfigError naming ``option`` unless its value is a finite number > 0 (or not given)."""
+    value = getattr(args, option.removeprefix("--").replace("-", "_"))
+    if value is not None:
+        as_float(value, source=option, field="", minimum=0, strict_min=True)
+
+
+def _check_arguments(args) -> None:
+    """The numeric options of ``args``' command, before any work: finite and in range, else a
+    ConfigError naming the option (``--max-residual-mm: expected a number > 0, got -1.0``)."""
+    for option in {"decode": ("--plane-z-mm",), "reconstruct": ("--plane-z-mm", "--max-residual-mm"),
+                   "calibrate": ("--square-mm", "--max-point-residual-mm")}.get(args.command, ()):
+        _positive(args, option)
+    if args.command == "decode" and args.black_level is not None:
+        as_float(args.black_level, source="--black-level", field="", minimum=0)
+    if args.command == "calibrate":
+        fraction = as_float(args.hollow_fraction, source="--hollow-fraction", field="", minimum=0)
+        if fraction >= 1:
+            raise ConfigError(f"--hollow-fraction: expected a fraction >= 0 and < 1 of the square, got {fraction}")
+        if args.min_poses_per_ray < 2:
+            raise ConfigError(f"--min-poses-per-ray: expected an integer >= 2 (a ray needs two points), "
+                              f"got {args.min_poses_per_ray}")
+
+
 def _decode(args) -> str:
-    if not args.plane_z_mm > 0:
-        raise InputError(f"--plane-z-mm: expected a positive depth, got {args.plane_z_mm}")
     filters = load_filter_set(args.filters) if args.filters else None
     calibration = load_calibration(args.calib) if args.calib else None
     if args.frame.suffix.lower() in IMAGE_SUFFIXES and not args.frame.is_dir():
@@ -187,8 +210,11 @@ def _board(args) -> Checkerboard | None:
         raise InputError(f"--board: expected COLSxROWS inner corners (e.g. 9x6), got {args.board!r}")
     if args.square_mm is None:
         raise InputError("--square-mm: needed with --board")
-    return Checkerboard(inner_corners=(int(parts[0]), int(parts[1])), square_mm=args.square_mm,
-                        hollow_fraction=args.hollow_fraction)
+    try:
+        return Checkerboard(inner_corners=(int(parts[0]), int(parts[1])), square_mm=args.square_mm,
+                            hollow_fraction=args.hollow_fraction)
+    except CalibrationInputError as exc:
+        raise ConfigError(f"--board {args.board}: {exc}") from None
 
 
 def _calibrate(args) -> str:
@@ -216,8 +242,6 @@ def _calibrate(args) -> str:
 
 
 def _reconstruct(args) -> str:
-    if not args.plane_z_mm > 0:
-        raise InputError(f"--plane-z-mm: expected a positive depth, got {args.plane_z_mm}")
     opts = ReconstructOptions(max_residual_mm=args.max_residual_mm)
     cal = load_calibration(args.calib)
     fd = read_frame(args.frame, prefer=args.image)
@@ -252,8 +276,9 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
 
     def command() -> int:
+        _check_arguments(args)  # before any work
         owned, what = OUTPUTS[args.command]
-        check_output(args.out, force=args.force, owned=owned, what=what)  # before any work
+        check_output(args.out, force=args.force, owned=owned, what=what)
         print(COMMANDS[args.command](args))
         return 0
 

@@ -250,3 +250,31 @@ def test_a_damaged_scene_mesh_is_one_error_line_naming_it(frame, tmp_path, capsy
     (damaged / "scene.ply").write_bytes(mesh[:len(mesh) // 2])
     _refused(capsys, ["reconstruct", damaged, "--calib", frame / "frame.json", "--truth-correspondences",
                       "--out", tmp_path / "out"], tmp_path / "out", f"{damaged / 'scene.ply'}: not a readable mesh")
+
+
+# --- the numeric options --------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("command, option, value, needle", [
+    ("decode", "--plane-z-mm", "nan", "expected a finite number, got nan"),
+    ("decode", "--plane-z-mm", "inf", "expected a finite number, got inf"),
+    ("decode", "--plane-z-mm", "0", "expected a number > 0, got 0.0"),
+    ("decode", "--black-level", "nan", "expected a finite number, got nan"),
+    ("decode", "--black-level", "-5", "expected a number >= 0, got -5.0"),
+    ("reconstruct", "--plane-z-mm", "-100", "expected a number > 0, got -100.0"),
+    ("reconstruct", "--max-residual-mm", "-1", "expected a number > 0, got -1.0"),
+    ("reconstruct", "--max-residual-mm", "inf", "expected a finite number, got inf"),
+    ("calibrate", "--square-mm", "nan", "expected a finite number, got nan"),
+    ("calibrate", "--hollow-fraction", "1", "expected a fraction >= 0 and < 1 of the square, got 1.0"),
+    ("calibrate", "--min-poses-per-ray", "1", "expected an integer >= 2 (a ray needs two points), got 1"),
+    ("calibrate", "--max-point-residual-mm", "nan", "expected a finite number, got nan"),
+    ("calibrate", "--board", "0x6", "0x6: board: inner_corners: expected two integers >= 2")])
+def test_a_bad_number_names_its_option(frame, tmp_path, capsys, monkeypatch, command, option, value, needle):
+    """They raised errors naming an options class's field (ReconstructOptions.max_residual_mm), the image
+    file (--black-level) or nothing (--plane-z-mm inf: every spot unidentified, exit 0)."""
+    _no_decoding(monkeypatch)
+    argv = {"decode": ["decode", frame], "reconstruct": ["reconstruct", frame, "--calib", frame / "frame.json"],
+            "calibrate": ["calibrate", frame, "--board", "9x6", "--square-mm", "5"]}[command]
+    if option == "--black-level":  # an image file's option
+        argv = ["decode", _write_image(tmp_path / "image.png", _image_dn(frame)), "--filters", "rgb", "--calib",
+                frame / "frame.json"]
+    _refused(capsys, [*argv, option, value, "--out", tmp_path / "out"], tmp_path / "out", f"error: {option}", needle)

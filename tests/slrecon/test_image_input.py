@@ -185,5 +185,5 @@ def test_bad_image_inputs_exit_2_with_one_line(frames, tmp_path, capsys):
                                                                      "--calib", calib)
     # --black-level belongs to image files (a frame records its own)
     assert "--black-level: only for an image file" in error(frame, "--black-level", "64")
-    assert "black level: expected a finite number" in error(png, "--filters", "rgb", "--calib", calib,
+    assert "--black-level: expected a finite number" in error(png, "--filters", "rgb", "--calib", calib,
                                                             "--black-level", "nan")
