@@ -105,7 +105,8 @@ def _check_camera_matrix(K: np.ndarray, where: str) -> None:
     if not (fx > 0 and fy > 0):
         raise CalibrationError(f"{where}: K: expected positive focal lengths K[0][0] (fx) and K[1][1] (fy), "
                                f"got fx = {fx:g}, fy = {fy:g}")
-    zeros = np.array([K[0, 1] / fx, K[1, 0] / fy, K[2, 0], K[2, 1], K[2, 2] - 1.0])
+    with np.errstate(over="ignore"):  # (a skew over a tiny fx is as wrong as any other)
+        zeros = np.array([K[0, 1] / fx, K[1, 0] / fy, K[2, 0], K[2, 1], K[2, 2] - 1.0])
     if np.any(np.abs(zeros) > 1e-9):
         raise CalibrationError(f"{where}: K: expected the form [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (OpenCV's camera "
                                f"matrix, no skew), got {K.tolist()}")
@@ -121,7 +122,7 @@ def _check_intrinsics_for(K: np.ndarray, width_px: int, height_px: int, where: s
     low, high = FOCAL_RANGE_IMAGE_SIZES
     for name, f, size in (("fx", K[0, 0], width_px), ("fy", K[1, 1], height_px)):
         if not low * size <= f <= high * size:
-            fov = 2 * math.degrees(math.atan(size / (2 * f)))
+            fov = 2 * math.degrees(math.atan2(size, 2 * float(f)))
             raise CalibrationError(f"{where}: K: focal length {name} = {f:g} px gives a field of view of {fov:.3g} deg "
                                    f"over the image's {size} px (expected {name} of {low:g}-{high:g} x {size} px: "
                                    f"0.6-178 deg)")
@@ -233,7 +234,7 @@ class CalibrationData:
                                    f"got {dist.size}")
         _check_distortion(dist, where)
         centre = _array(d, "projector_centre_mm", (3,), where)
-        if np.linalg.norm(centre) > MAX_PROJECTOR_DISTANCE_MM:
+        if np.max(np.abs(centre)) > MAX_PROJECTOR_DISTANCE_MM or np.linalg.norm(centre) > MAX_PROJECTOR_DISTANCE_MM:
             raise CalibrationError(f"{where}: projector_centre_mm: {centre.tolist()} is farther than "
                                    f"{MAX_PROJECTOR_DISTANCE_MM:g} mm from the camera (expected mm, camera frame)")
         rays = _rays(d, where)
@@ -247,7 +248,8 @@ class CalibrationData:
             uniq, count = np.unique(ids, return_counts=True)
             if np.any(count > 1):
                 raise CalibrationError(f"{where}: fibre_id: fibre {_fibre_list(uniq[count > 1])} listed more than once")
-        norm = np.linalg.norm(rays, axis=1)
+        with np.errstate(over="ignore", under="ignore"):  # (a length beyond float64's range is refused below)
+            norm = np.linalg.norm(rays, axis=1)
         bad = ~(np.isfinite(norm) & (norm > 0))
         if bad.any():
             raise CalibrationError(f"{where}: ray_direction: fibre {_fibre_list(ids[bad])}: missing, non-finite or "
