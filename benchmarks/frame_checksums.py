@@ -61,8 +61,9 @@ def frame_checksums(frame_dir: Path) -> dict[str, str]:
     return out
 
 
-#: decode.json keys that differ between runs of the same decode (wall times, where the frame was)
-DECODE_VOLATILE = ("timings_s", "frame")
+#: decode.json keys that differ between runs of the same decode (wall times, where the frame and its
+#: calibration were)
+DECODE_VOLATILE = ("timings_s", "frame", "calibration")
 
 
 def decode_checksums(frame_dir: Path, work: Path) -> dict[str, str]:

@@ -212,6 +212,30 @@ class CalibrationData:
                                    f"{height_px} ({image}): a calibration of another camera or resolution")
         _check_intrinsics_for(self.K, width_px, height_px, where)
 
+    def difference(self, other: CalibrationData, *, rtol: float = 1e-9) -> str | None:
+        """The first field in which ``other`` is another calibration than this one, or None: image size and
+        fibre ids exactly, the numbers (rays matched by fibre id) within ``rtol`` (relative; 1e-12
+        absolute for zeros), so that the same calibration read from a frame's frame.json and from a
+        calibration file written from it (whose rays are normalised once more: 1e-16 apart) is the same."""
+        def close(a, b) -> bool:
+            return a is None and b is None or (a is not None and b is not None and np.shape(a) == np.shape(b)
+                                               and np.allclose(a, b, rtol=rtol, atol=1e-12))
+
+        if self.image_size_px != other.image_size_px:
+            return "image_size_px"
+        if sorted(self.fibre_id.tolist()) != sorted(other.fibre_id.tolist()):
+            return "fibre_id"
+        mine, theirs = np.argsort(self.fibre_id), np.argsort(other.fibre_id)
+        wavelengths = [None if c.centre_wavelength_nm is None else c.centre_wavelength_nm[order]
+                       for c, order in ((self, mine), (other, theirs))]
+        for name, a, b in (("K", self.K, other.K), ("distortion", self.distortion, other.distortion),
+                           ("projector_centre_mm", self.projector_centre_mm, other.projector_centre_mm),
+                           ("ray_direction", self.ray_direction[mine], other.ray_direction[theirs]),
+                           ("centre_wavelength_nm", *wavelengths)):
+            if not close(a, b):
+                return name
+        return None
+
     @classmethod
     def from_dict(cls, d: Any, *, where: str = "calibration") -> CalibrationData:
         """From a calibration file's object or a frame's ``calibration`` (other keys are ignored). A dict

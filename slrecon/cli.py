@@ -34,10 +34,14 @@ whose board is not found, or fibres seen on too few poses, print ``slrecon: warn
     slrecon reconstruct FRAME_DIR --calib CALIB.json --out DIR [--method ...] [--filters ...]
                    [--image image_dn|image] [--truth-correspondences] [--max-residual-mm 0.5]
                    [--plane-z-mm 100] [--no-mesh] [--force]
+    slrecon reconstruct FRAME_DIR --calib CALIB.json --decoded DECODE_DIR --out DIR [--max-residual-mm 0.5] ...
 
 Decodes the frame with the calibration and triangulates its spots (slrecon.reconstruct): DIR/points.ply,
 points.csv, mesh.ply (unless ``--no-mesh``) and reconstruct.json (counts, residuals, and the
-point-to-surface error against the frame's scene.ply when it has one), atomically.
+point-to-surface error against the frame's scene.ply when it has one), atomically. ``--decoded``
+reuses a decode of this frame written by ``slrecon decode`` (its spots.csv) instead of decoding it
+again: it must be of this frame's image (decode.json's image_sha256) and made with this
+calibration (its calibration.json), else an error; the decoder's options are the decode's.
 
     slrecon truth-calib FRAME_DIR --out CALIB.json [--force]
 
@@ -62,8 +66,9 @@ from slrecon.calibrate import (CalibrationInputError, CameraCalibrationOptions, 
 from slrecon.decode import DECODE_METHODS, decode_frame
 from slrecon.geometry import is_calibration_file, load_calibration, save_calibration
 from slrecon.inputs import IMAGE_SUFFIXES, read_frame, read_image
-from slrecon.outputs import is_decode_dir, write_outputs
+from slrecon.outputs import DecodeDirectory, is_decode_dir, read_decode, write_outputs
 from slrecon.reconstruct import ReconstructOptions, is_reconstruction_dir, reconstruct_frame, write_reconstruction
+from slrecon.reference import DEFAULT_PLANE_Z_MM
 
 __all__ = ["main", "build_parser"]
 
@@ -123,19 +128,24 @@ def build_parser() -> argparse.ArgumentParser:
                    help="hold the tangential distortion p1, p2 at 0 (a centred lens, e.g. a rigid endoscope)")
     c.add_argument("--force", action="store_true", help="replace --out if it exists")
 
-    r = sub.add_parser("reconstruct", help="decode one frame and triangulate its spots")
+    r = sub.add_parser("reconstruct", help="decode one frame (or reuse its decode) and triangulate its spots")
     r.add_argument("frame", type=Path, help="frame directory")
     r.add_argument("--calib", type=Path, required=True, help="calibration file (or a frame.json)")
     r.add_argument("--out", type=Path, required=True, help="output directory (replaced atomically)")
-    r.add_argument("--method", choices=tuple(DECODE_METHODS), default="ncut",
+    r.add_argument("--decoded", type=Path, default=None, metavar="DIR",
+                   help="triangulate the spots of this decode of the frame (written by slrecon decode with this "
+                        "calibration) instead of decoding it again")
+    r.add_argument("--method", choices=tuple(DECODE_METHODS), default=None,
                    help="the decoder's segmentation (as for decode; default ncut)")
     r.add_argument("--filters", default=None, help="the decoder's filter curves (as for decode)")
-    r.add_argument("--image", choices=("image_dn", "image"), default="image_dn", help="which array to decode")
+    r.add_argument("--image", choices=("image_dn", "image"), default=None,
+                   help="which array to decode (default image_dn)")
     r.add_argument("--truth-correspondences", action="store_true",
                    help="triangulate the frame's true spot positions and fibres instead of decoding")
     r.add_argument("--max-residual-mm", type=float, default=ReconstructOptions.max_residual_mm,
                    help="reject points whose camera and fibre rays pass farther apart (default 0.5 mm)")
-    r.add_argument("--plane-z-mm", type=float, default=100.0, help="the decoder's reference plane depth, mm")
+    r.add_argument("--plane-z-mm", type=float, default=None, help="the decoder's reference plane depth, mm "
+                                                                   "(default 100)")
     r.add_argument("--no-mesh", action="store_true", help="do not write mesh.ply")
     r.add_argument("--force", action="store_true", help="replace --out if it exists")
 
@@ -241,14 +251,34 @@ def _calibrate(args) -> str:
             f"{len(q['uncalibrated_fibres'])} fibres uncalibrated")
 
 
+def _decoded(args) -> DecodeDirectory | None:
+    """The decode --decoded names (read back), refusing the decoder's options beside it: the decode's are used."""
+    if args.decoded is None:
+        return None
+    given = [option for option, value in (("--method", args.method), ("--filters", args.filters),
+                                          ("--image", args.image), ("--plane-z-mm", args.plane_z_mm))
+             if value is not None] + (["--truth-correspondences"] if args.truth_correspondences else [])
+    if given:
+        raise InputError(f"{given[0]}: not with --decoded (the decode's own, recorded in "
+                         f"{args.decoded / 'decode.json'}, is used)")
+    decoded = read_decode(args.decoded)
+    if decoded.summary["image_source"] not in ("image_dn", "image"):
+        raise InputError(f"{args.decoded / 'decode.json'}: image_source: a decode of an image file "
+                         f"({decoded.summary['frame']}); reconstruct reads a frame directory")
+    return decoded
+
+
 def _reconstruct(args) -> str:
     opts = ReconstructOptions(max_residual_mm=args.max_residual_mm)
     cal = load_calibration(args.calib)
-    fd = read_frame(args.frame, prefer=args.image)
+    decoded = _decoded(args)
+    image = decoded.summary["image_source"] if decoded is not None else (args.image or "image_dn")
+    plane_z_mm = DEFAULT_PLANE_Z_MM if args.plane_z_mm is None else args.plane_z_mm
+    fd = read_frame(args.frame, prefer=image)
     filters = load_filter_set(args.filters) if args.filters else None
-    rec, faces, summary = reconstruct_frame(fd, cal, method=args.method, filters=filters,
+    rec, faces, summary = reconstruct_frame(fd, cal, method=args.method or "ncut", filters=filters,
                                             truth_correspondences=args.truth_correspondences,
-                                            plane_z_mm=args.plane_z_mm, options=opts)
+                                            plane_z_mm=plane_z_mm, options=opts, decoded=decoded)
     summary["calibration"] = str(args.calib)
     write_reconstruction(rec, args.out, summary=summary, faces=None if args.no_mesh else faces, overwrite=True)
     line = (f"wrote {args.out}: {rec.n_points} points of {summary['n_spots']} spots "

@@ -265,7 +265,9 @@ def decode_frame(frame, *, method: str = "ncut", filters: FilterSet | None = Non
                  identify_options: IdentifyOptions | None = None, **kwargs) -> DecodeResult:
     """Decode an slsim frame directory (or a FrameData). filters : default the frame record's filter
     set; calibration : default the frame's (either must fit the image's size: CalibrationError). Scores
-    against the frame's truth when it has one."""
+    against the frame's truth when it has one. ``info`` records what was decoded: the frame, its
+    ``image_source`` and ``image_sha256`` (FrameData.image_sha256), the filters and where the
+    calibration came from (``calibration``: its file, or the frame's frame.json)."""
     fd = frame if isinstance(frame, FrameData) else read_frame(frame)
     where = str(fd.path / "frame.json")
     cal_warnings = []
@@ -289,7 +291,7 @@ def decode_frame(frame, *, method: str = "ncut", filters: FilterSet | None = Non
                        identify_options=identify_options, **kwargs)
     metrics, match = score_against_truth(fd, res.centroids_px, res.identification.fibre_id)
     info = dict(res.info)
-    info.update(frame=str(fd.path), image_source=fd.source, filters=filters.source,
-                calibration_warnings=cal_warnings, plane_z_mm=plane_z_mm)
+    info.update(frame=str(fd.path), image_source=fd.source, image_sha256=fd.image_sha256(), filters=filters.source,
+                calibration=calibration.source, calibration_warnings=cal_warnings, plane_z_mm=plane_z_mm)
     return DecodeResult(**{**res.__dict__, "metrics": metrics, "match": match, "channels": fd.channels,
                            "info": info})

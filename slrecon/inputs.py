@@ -40,6 +40,7 @@ sample order (R, G, B, A) is the band order.
 """
 from __future__ import annotations
 
+import hashlib
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -92,6 +93,15 @@ class FrameData:
     def image_name(self) -> str:
         """Where ``image`` comes from, for messages: ``FRAME/arrays.npz: image_dn`` or the image file."""
         return str(self.path) if self.source == "file" else f"{self.path / 'arrays.npz'}: {self.source}"
+
+    def image_sha256(self) -> str:
+        """The sha256 (hex) of the decoder's input, ``image`` (dtype, shape, bytes) and ``channel_scale``:
+        what identifies the image a decode decoded (decode.json's ``image_sha256``; ~30 ms for a
+        1024 x 768 x 8 image)."""
+        digest = hashlib.sha256(f"{self.image.dtype.str}{self.image.shape}".encode())
+        digest.update(np.ascontiguousarray(self.image).data)
+        digest.update(np.asarray(self.channel_scale, dtype=np.float64).tobytes())
+        return digest.hexdigest()
 
     def check_calibration(self, calibration: Calibration) -> None:
         """CalibrationError unless ``calibration`` fits this image's size (CalibrationData.check_image_size)."""

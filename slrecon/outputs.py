@@ -1,7 +1,10 @@
 """The decoder's outputs of one frame (``slrecon decode``): ``spots.csv`` (one row per detected spot),
-``decode.json`` (counts, timings, the pipeline's notes and the metrics against truth) and, unless
-``figure=False``, ``decode.png`` (slrecon.figures), written atomically (a temporary directory
-renamed into place).
+``decode.json`` (counts, timings, the pipeline's notes and the metrics against truth; what was
+decoded: ``frame``, ``image_source``, ``image_sha256``, and ``calibration``, where the calibration
+came from), ``calibration.json`` (the calibration the spots were identified with, a calibration
+file) and, unless ``figure=False``, ``decode.png`` (slrecon.figures), written atomically (a
+temporary directory renamed into place). ``read_decode`` reads them back (``slrecon reconstruct
+--decoded``).
 
 spots.csv columns: spot, u_px, v_px (centroid), area_px, intensity (summed channel sum),
 colour_<channel> (unit colour vector, channel-scaled), colour_sigma_rad, halo_fraction (empty
@@ -14,17 +17,26 @@ from __future__ import annotations
 import csv
 import io
 import json
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from slio.atomic import write_dir_atomic
+from slio.errors import InputError
 from slio.jsonable import json_ready
+from slio.validate import read_json
 from slrecon.decode import DecodeResult
 from slrecon.figures import plot_decode
+from slrecon.geometry import Calibration, load_calibration
 from slrecon.identify import STAGES
 
-__all__ = ["spots_csv", "decode_summary", "write_outputs", "is_decode_dir"]
+__all__ = ["spots_csv", "decode_summary", "write_outputs", "is_decode_dir", "DecodeDirectory", "DecodeDirError",
+           "read_decode"]
+
+
+class DecodeDirError(InputError):
+    """A decode directory that cannot be read back; the message names the file and field."""
 
 
 def spots_csv(res: DecodeResult) -> str:
@@ -61,10 +73,13 @@ def decode_summary(res: DecodeResult) -> dict:
 
 
 def write_outputs(res: DecodeResult, out_dir, *, figure: bool = True) -> Path:
-    """spots.csv, decode.json and (``figure``) decode.png into ``out_dir``, atomically."""
+    """spots.csv, decode.json, calibration.json and (``figure``) decode.png into ``out_dir``, atomically."""
+    calibration = res.reference.calibration.to_file_dict(created_by="slrecon decode (identified the spots with it)")
+
     def writer(tmp: Path):
         (tmp / "spots.csv").write_text(spots_csv(res))
         (tmp / "decode.json").write_text(json.dumps(decode_summary(res), indent=1))
+        (tmp / "calibration.json").write_text(json.dumps(calibration, indent=1) + "\n")
         if figure:
             plot_decode(res, tmp / "decode.png")
 
@@ -79,3 +94,52 @@ def is_decode_dir(path) -> bool:
     except (OSError, UnicodeDecodeError, json.JSONDecodeError):
         return False
     return isinstance(summary, dict) and "method" in summary and "n_spots" in summary
+
+
+@dataclass(frozen=True, eq=False)
+class DecodeDirectory:
+    """A decode directory read back (``read_decode``): ``summary`` (decode.json), the spots'
+    ``centroids_px`` (N, 2) u, v (spots.csv's 4 decimals) and ``fibre_id`` (N,) (-1: not identified),
+    and the ``calibration`` they were identified with (calibration.json)."""
+
+    path: Path
+    summary: dict
+    centroids_px: np.ndarray
+    fibre_id: np.ndarray
+    calibration: Calibration
+
+    @property
+    def method(self) -> str:
+        return self.summary["method"]
+
+
+def read_decode(path) -> DecodeDirectory:
+    """A directory written by ``write_outputs``; DecodeDirError naming the file, line and field otherwise."""
+    path = Path(path)
+    summary = read_json(path / "decode.json", error=DecodeDirError,
+                        not_found=f"not found (is {path} a directory written by slrecon decode?)")
+    for key in ("method", "n_spots", "frame", "image_source"):
+        if not isinstance(summary, dict) or key not in summary:
+            raise DecodeDirError(f"{path / 'decode.json'}: {key}: missing (expected a decode.json of slrecon decode)")
+    if "image_sha256" not in summary:
+        raise DecodeDirError(f"{path / 'decode.json'}: image_sha256: missing (a decode written before slrecon recorded "
+                             f"which image it decoded: decode the frame again)")
+    calibration = load_calibration(path / "calibration.json")
+    spots = path / "spots.csv"
+    try:
+        with spots.open(newline="") as f:
+            rows = list(csv.DictReader(f))
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise DecodeDirError(f"{spots}: cannot read ({exc})") from None
+    uv, fibre = np.zeros((len(rows), 2)), np.zeros(len(rows), dtype=np.int64)
+    for i, row in enumerate(rows):
+        try:
+            uv[i] = float(row["u_px"]), float(row["v_px"])
+            fibre[i] = int(row["fibre_id"])
+        except (KeyError, TypeError, ValueError):
+            raise DecodeDirError(f"{spots}: line {i + 2}: u_px, v_px, fibre_id: expected numbers, got "
+                                 f"{row.get('u_px')!r}, {row.get('v_px')!r}, {row.get('fibre_id')!r}") from None
+    if len(rows) != summary["n_spots"] or not np.isfinite(uv).all():
+        raise DecodeDirError(f"{spots}: expected {summary['n_spots']} spots with finite centroids (decode.json's "
+                             f"n_spots), got {len(rows)}")
+    return DecodeDirectory(path=path, summary=summary, centroids_px=uv, fibre_id=fibre, calibration=calibration)

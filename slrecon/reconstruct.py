@@ -39,11 +39,12 @@ from slio.errors import InputError
 from slio.jsonable import json_ready
 from slrecon.geometry import Calibration
 from slrecon.inputs import FrameData, FrameFormatError, read_frame
+from slrecon.outputs import DecodeDirError, DecodeDirectory
 from slrecon.reference import DEFAULT_PLANE_Z_MM
 
 __all__ = ["ReconstructOptions", "Reconstruction", "SurfaceErrorStats", "REJECT_REASONS", "triangulate_spots",
            "surface_mesh", "ply_text", "points_csv", "load_mesh", "surface_distances", "surface_error",
-           "surface_error_of", "reconstruct_frame", "write_reconstruction", "is_reconstruction_dir"]
+           "surface_error_of", "check_decode_of", "reconstruct_frame", "write_reconstruction", "is_reconstruction_dir"]
 
 #: Why a spot gave no point (``Reconstruction.rejected_reason`` values).
 REJECT_REASONS = ("no_fibre", "unknown_fibre", "residual", "behind")
@@ -226,19 +227,42 @@ def _stats(x: np.ndarray) -> dict:
     return {"mean": float(np.mean(x)), "median": float(np.median(x)), "max": float(np.max(x))}
 
 
+def check_decode_of(decoded: DecodeDirectory, frame: FrameData, calibration: Calibration) -> None:
+    """DecodeDirError unless ``decoded`` is a decode of ``frame``'s image (decode.json's image_sha256:
+    the digest of the decoder's input, so a copied or moved frame is still its frame, a re-rendered one
+    is not) made with ``calibration`` (its calibration.json: CalibrationData.difference). A decode made
+    with another calibration is refused, not warned about: its fibre ids were found with that
+    calibration's epipolar curves and reference pattern, and triangulating them with other rays gives a
+    reconstruction that is neither that decode's nor the one reconstruct would make (decoding with
+    ``calibration``)."""
+    where = decoded.path / "decode.json"
+    if decoded.summary["image_sha256"] != frame.image_sha256():
+        raise DecodeDirError(f"{where}: image_sha256: a decode of another image ({decoded.summary['frame']}, its "
+                             f"{decoded.summary['image_source']}) than {frame.image_name}: decode this frame, or "
+                             f"reconstruct the frame it decoded")
+    field = decoded.calibration.difference(calibration)
+    if field is not None:
+        raise DecodeDirError(f"{decoded.path / 'calibration.json'}: {field}: the spots were identified with another "
+                             f"calibration ({decoded.summary.get('calibration')}) than {calibration.source or 'this one'}: decode "
+                             f"again with this calibration, or reconstruct with that one")
+
+
 def reconstruct_frame(frame, calibration: Calibration, *, method: str = "ncut", filters=None,
                       truth_correspondences: bool = False, plane_z_mm: float = DEFAULT_PLANE_Z_MM,
-                      options: ReconstructOptions | None = None) -> tuple[Reconstruction, np.ndarray | None, dict]:
+                      options: ReconstructOptions | None = None,
+                      decoded: DecodeDirectory | None = None) -> tuple[Reconstruction, np.ndarray | None, dict]:
     """Decode an slsim frame directory (or FrameData) with ``calibration`` and the decoder ``method``
     (slrecon.decode.DECODE_METHODS) and triangulate its spots (or, with ``truth_correspondences``,
-    its visible fibres' true image positions). Returns
-    (reconstruction, mesh faces (T, 3) or None, summary dict for reconstruct.json); the summary has
-    the surface error against the frame's ``scene.ply`` when the frame has one."""
+    its visible fibres' true image positions; or, with ``decoded``, the spots of a decode of this
+    frame with this calibration, read back by slrecon.outputs.read_decode: ``check_decode_of``).
+    Returns (reconstruction, mesh faces (T, 3) or None, summary dict for reconstruct.json); the
+    summary has the surface error against the frame's ``scene.ply`` when the frame has one."""
     opts = options or ReconstructOptions()
     fd = frame if isinstance(frame, FrameData) else read_frame(frame)
+    fd.check_calibration(calibration)
+    method = decoded.method if decoded is not None else method
     summary = {"frame": str(fd.path), "spots": "truth" if truth_correspondences else f"decoder ({method})"}
     if truth_correspondences:
-        fd.check_calibration(calibration)  # (the decoder checks it otherwise)
         sp = (fd.truth or {}).get("spots") or {}
         if any(k not in sp for k in ("fibre_id", "u_px", "v_px", "status")):
             raise FrameFormatError(f"{fd.path / 'arrays.npz'}: spot_fibre_id/u_px/v_px/status: missing "
@@ -246,6 +270,11 @@ def reconstruct_frame(frame, calibration: Calibration, *, method: str = "ncut", 
         vis = np.asarray(sp["status"]) == "visible"
         uv = np.stack([sp["u_px"], sp["v_px"]], axis=1).astype(np.float64)[vis]
         fid = np.asarray(sp["fibre_id"], dtype=np.int64)[vis]
+    elif decoded is not None:
+        check_decode_of(decoded, fd, calibration)
+        uv, fid = decoded.centroids_px, decoded.fibre_id
+        summary["decoded"] = str(decoded.path)
+        summary["decode"] = {key: decoded.summary.get(key) for key in ("n_spots", "n_identified", "metrics")}
     else:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # recorded by slrecon decode; not the reconstruction's

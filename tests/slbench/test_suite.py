@@ -35,3 +35,23 @@ def test_suite_settings_reach_the_frame_records(tmp_path, variant):
     from slsim.pipeline import render_record
 
     np.testing.assert_array_equal(render_record(record).image, slsim.load_frame(frame_dir).image)
+
+
+def test_each_frame_is_decoded_once_per_method(tmp_path, monkeypatch, variant):
+    """score_frame reconstructs and scores a method's points from its one decode (issue 20: nothing is
+    decoded twice), and "manual" decodes nothing."""
+    import slrecon.decode
+
+    decoded, decode_frame = [], slrecon.decode.decode_frame
+
+    def counting(frame, **options):
+        decoded.append((frame.path.name, options["method"]))
+        return decode_frame(frame, **options)
+
+    monkeypatch.setattr(slrecon.decode, "decode_frame", counting)
+    (tmp_path / "suite.toml").write_text(
+        'name = "twice"\ncameras = ["rgb", "ms8"]\nsensor = "none"\nspp = 1\nwidth_px = 64\nheight_px = 48\n'
+        f'methods = ["fast", "ncut"]\n[[scene]]\nfile = "{REPO / "scenes" / "plane.toml"}"\n')
+    results = run_suite(load_suite(tmp_path / "suite.toml"), tmp_path / "cache")
+    assert decoded == [(f["frame"], method) for f in results["frames"] for method in ("fast", "ncut")]
+    assert all(set(f["decoders"]) == {"fast", "ncut", "manual"} for f in results["frames"])

@@ -13,6 +13,7 @@ import pytest
 from tests.conftest import CSV_PROVENANCE
 from slrecon.cli import build_parser, main
 from slrecon.decode import DECODE_METHODS
+from slrecon.geometry import load_calibration
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -43,11 +44,15 @@ def test_decode_writes_spots_json_and_figure(frames, tmp_path, capsys, camera, m
     code, stdout, err = _run(["decode", frames[camera], "--method", method, "--out", out], capsys)
     assert code == 0, err
     assert "identification Sen" in stdout
-    assert sorted(p.name for p in out.iterdir()) == ["decode.json", "decode.png", "spots.csv"]
+    assert sorted(p.name for p in out.iterdir()) == ["calibration.json", "decode.json", "decode.png", "spots.csv"]
     summary = json.loads((out / "decode.json").read_text())
     m = summary["metrics"]
     assert summary["method"] == method and summary["image_source"] == "image_dn"
     assert summary["segment_method"] == DECODE_METHODS[method]  # "fast" segments with the watershed
+    # what was decoded: the image's digest, and the calibration the spots were identified with (issue 20)
+    own = frames[camera] / "frame.json"
+    assert len(summary["image_sha256"]) == 64 and summary["calibration"] == f"{own}: calibration"
+    assert load_calibration(out / "calibration.json").difference(load_calibration(own)) is None
     assert m["sen_d"] >= 0.95 and m["pre_d"] >= 0.98 and m["pre_i"] >= 0.99 and m["sen_i"] >= 0.9
     with (out / "spots.csv").open() as f:
         rows = list(csv.DictReader(f))
@@ -190,7 +195,7 @@ def test_decode_without_figure_imports_no_plotting_library(frames, tmp_path):
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     assert r.returncode == 0, r.stderr
     assert r.stdout.splitlines()[-1] == "0 []"
-    assert sorted(p.name for p in (tmp_path / "o").iterdir()) == ["decode.json", "spots.csv"]
+    assert sorted(p.name for p in (tmp_path / "o").iterdir()) == ["calibration.json", "decode.json", "spots.csv"]
 
 
 def test_module_entry_point(frames, tmp_path):

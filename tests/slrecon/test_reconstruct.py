@@ -3,6 +3,7 @@ on synthetic geometry (slrecon.synthetic_pattern's probe-like calibration; no re
 from __future__ import annotations
 
 import json
+import shutil
 import warnings
 from pathlib import Path
 
@@ -228,3 +229,75 @@ def test_cli_reconstruct_bad_calibration_files(frame, tmp_path, capsys):
         code, _, err = _run(["reconstruct", path, "--calib", tmp_path / name, "--out", tmp_path / "o"], capsys)
         assert code == 2 and err.startswith("slrecon: error: ") and msg in err and err.count("\n") == 1
     assert not (tmp_path / "o").exists()
+
+
+# --- reusing a decode (issue 20) ----------------------------------------------------------------------------
+
+def _points(out: Path) -> dict[str, np.ndarray]:
+    table = np.genfromtxt(out / "points.csv", delimiter=",", names=True)
+    return {name: table[name] for name in table.dtype.names}
+
+
+def test_reconstruct_from_a_decode_equals_the_one_that_decodes(frame, tmp_path, capsys):
+    """``reconstruct --decoded`` triangulates the decode's spots instead of decoding again: the same
+    spots, fibres and points. The decode here used the frame's own calibration, the reconstruction a
+    calibration file written from it (rays normalised once more, 1e-16 apart): the same calibration.
+    spots.csv holds centroids to 4 decimals (0.00005 px): at 100 mm with f = 277 px and the probe 50 mm
+    beside the camera a point moves by <= 0.00005 px x 0.72 mm/px (z^2 / (f b)) = 0.00004 mm, hence 2e-4 mm."""
+    path, cal = frame
+    calib = save_calibration(cal, tmp_path / "calib.json")
+    code, _, err = _run(["decode", path, "--method", "fast", "--no-figure", "--out", tmp_path / "dec"], capsys)
+    assert code == 0, err
+    assert sorted(p.name for p in (tmp_path / "dec").iterdir()) == ["calibration.json", "decode.json", "spots.csv"]
+    code, _, err = _run(["reconstruct", path, "--calib", calib, "--method", "fast", "--out", tmp_path / "again"], capsys)
+    assert code == 0, err
+    code, stdout, err = _run(["reconstruct", path, "--calib", calib, "--decoded", tmp_path / "dec", "--out",
+                              tmp_path / "reused"], capsys)
+    assert code == 0, err
+    again, reused = _points(tmp_path / "again"), _points(tmp_path / "reused")
+    assert len(again["spot"]) >= 110
+    for column in ("spot", "fibre_id", "u_px", "v_px"):  # (u, v: points.csv's 4 decimals too)
+        np.testing.assert_array_equal(reused[column], again[column])
+    for column in ("x_mm", "y_mm", "z_mm", "residual_mm"):
+        np.testing.assert_allclose(reused[column], again[column], rtol=0, atol=2e-4)
+    a, b = (json.loads((tmp_path / d / "reconstruct.json").read_text()) for d in ("again", "reused"))
+    assert b.pop("decoded") == str(tmp_path / "dec") and "decoded" not in a
+    assert b["decode"] == a["decode"] and b["spots"] == a["spots"] == "decoder (fast)"
+    assert {k: v for k, v in b.items() if k not in ("residual_mm", "surface_error_mm")} == \
+        {k: v for k, v in a.items() if k not in ("residual_mm", "surface_error_mm")}
+
+
+def test_a_decode_of_another_frame_or_calibration_is_refused(frame, tmp_path, capsys):
+    path, cal = frame
+    calib = save_calibration(cal, tmp_path / "calib.json")
+    assert main(["decode", str(path), "--method", "fast", "--no-figure", "--out", str(tmp_path / "dec")]) == 0
+    other = tmp_path / "other"  # the same frame, one pixel changed (rendered again with another seed, say)
+    shutil.copytree(path, other)
+    with np.load(other / "arrays.npz") as arrays:
+        members = dict(arrays)
+    members["image"][0, 0, 0] += 1.0
+    np.savez_compressed(other / "arrays.npz", **members)
+    moved = tmp_path / "moved"  # the same frame elsewhere: its image is the one decoded
+    shutil.copytree(path, moved)
+    shifted = save_calibration(Calibration(**{**cal.__dict__, "projector_centre_mm": cal.projector_centre_mm + 1.0}),
+                               tmp_path / "shifted.json")
+    (tmp_path / "old").mkdir()  # a decode written before decodes recorded their image
+    for name in ("spots.csv", "calibration.json"):
+        shutil.copy(tmp_path / "dec" / name, tmp_path / "old" / name)
+    summary = json.loads((tmp_path / "dec" / "decode.json").read_text())
+    (tmp_path / "old" / "decode.json").write_text(json.dumps({k: v for k, v in summary.items() if k != "image_sha256"}))
+    out = tmp_path / "out"
+    for frame_dir, calibration, decoded, extra, message in (
+            (other, calib, "dec", [], f"dec/decode.json: image_sha256: a decode of another image ({path}, its image) "
+                                      f"than {other / 'arrays.npz'}: image"),
+            (path, shifted, "dec", [], f"dec/calibration.json: projector_centre_mm: the spots were identified with "
+                                       f"another calibration ({path / 'frame.json'}: calibration) than {shifted}"),
+            (path, calib, "old", [], "old/decode.json: image_sha256: missing (a decode written before"),
+            (path, calib, "dec", ["--method", "fast"], "--method: not with --decoded"),
+            (path, calib, "dec", ["--truth-correspondences"], "--truth-correspondences: not with --decoded")):
+        code, _, err = _run(["reconstruct", frame_dir, "--calib", calibration, "--decoded", tmp_path / decoded, *extra,
+                             "--out", out], capsys)
+        assert code == 2 and err.count("\n") == 1 and message in err, err
+        assert not out.exists()
+    code, _, err = _run(["reconstruct", moved, "--calib", calib, "--decoded", tmp_path / "dec", "--out", out], capsys)
+    assert code == 0, err
