@@ -50,8 +50,8 @@ from slio.jsonable import json_ready
 from slio.validate import read_json
 
 __all__ = ["CalibrationData", "CalibrationError", "CALIBRATION_FORMAT", "CALIBRATION_VERSION", "CAMERA_POSE",
-           "DISTORTION_BOUNDS", "WAVELENGTH_RANGE_NM", "MAX_PROJECTOR_DISTANCE_MM", "simulated_calibration",
-           "save_calibration", "is_calibration_file"]
+           "DISTORTION_BOUNDS", "WAVELENGTH_RANGE_NM", "MAX_PROJECTOR_DISTANCE_MM", "FOCAL_RANGE_IMAGE_SIZES",
+           "simulated_calibration", "save_calibration", "is_calibration_file"]
 
 CALIBRATION_FORMAT = "slrecon-calibration"
 CALIBRATION_VERSION = 1
@@ -129,6 +129,7 @@ def _check_intrinsics_for(K: np.ndarray, width_px: int, height_px: int, where: s
 
 
 def _check_distortion(dist: np.ndarray, where: str) -> None:
+    """Each coefficient within its DISTORTION_BOUNDS (in OpenCV's order: dist has 4-14 of them)."""
     for i, (name, value) in enumerate(zip(DISTORTION_BOUNDS, dist)):
         bound = DISTORTION_BOUNDS[name]
         if abs(value) > bound:
@@ -218,8 +219,9 @@ class CalibrationData:
         absolute for zeros), so that the same calibration read from a frame's frame.json and from a
         calibration file written from it (whose rays are normalised once more: 1e-16 apart) is the same."""
         def close(a, b) -> bool:
-            return a is None and b is None or (a is not None and b is not None and np.shape(a) == np.shape(b)
-                                               and np.allclose(a, b, rtol=rtol, atol=1e-12))
+            if a is None or b is None:
+                return a is None and b is None
+            return np.shape(a) == np.shape(b) and np.allclose(a, b, rtol=rtol, atol=1e-12)
 
         if self.image_size_px != other.image_size_px:
             return "image_size_px"
@@ -258,6 +260,7 @@ class CalibrationData:
                                    f"got {dist.size}")
         _check_distortion(dist, where)
         centre = _array(d, "projector_centre_mm", (3,), where)
+        # (the largest coordinate first: the norm of huge ones would overflow)
         if np.max(np.abs(centre)) > MAX_PROJECTOR_DISTANCE_MM or np.linalg.norm(centre) > MAX_PROJECTOR_DISTANCE_MM:
             raise CalibrationError(f"{where}: projector_centre_mm: {centre.tolist()} is farther than "
                                    f"{MAX_PROJECTOR_DISTANCE_MM:g} mm from the camera (expected mm, camera frame)")

@@ -11,7 +11,9 @@ the frame's calibration unless ``--calib`` is given. A bare image file (slrecon.
 linear values: an 8-bit image is refused, being a gamma-encoded display image)
 records neither, so it needs ``--filters`` and ``--calib``; ``--black-level`` is subtracted from it
 (default 0; a frame records its own). Writes DIR/spots.csv, DIR/decode.json (with the paper's
-detection and identification metrics when the frame has truth) and DIR/decode.png, atomically.
+detection and identification metrics when the frame has truth, and what was decoded: the frame, the
+digest of its image, where the calibration came from), DIR/calibration.json (the calibration the
+spots were identified with) and DIR/decode.png, atomically (slrecon.outputs).
 Bad input prints one line ``slrecon: error: <file>: <field>: ...`` and exits with 2. Every command
 checks its ``--out`` before any work: new, or with ``--force`` an output of the same kind this
 project wrote (a decode, a reconstruction, a calibration file; never another file or directory),

@@ -243,8 +243,9 @@ def check_decode_of(decoded: DecodeDirectory, frame: FrameData, calibration: Cal
     field = decoded.calibration.difference(calibration)
     if field is not None:
         raise DecodeDirError(f"{decoded.path / 'calibration.json'}: {field}: the spots were identified with another "
-                             f"calibration ({decoded.summary.get('calibration')}) than {calibration.source or 'this one'}: decode "
-                             f"again with this calibration, or reconstruct with that one")
+                             f"calibration ({decoded.summary.get('calibration')}) than "
+                             f"{calibration.source or 'this one'}: decode again with this calibration, or reconstruct "
+                             f"with that one")
 
 
 def reconstruct_frame(frame, calibration: Calibration, *, method: str = "ncut", filters=None,

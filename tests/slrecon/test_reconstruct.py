@@ -249,7 +249,8 @@ def test_reconstruct_from_a_decode_equals_the_one_that_decodes(frame, tmp_path, 
     code, _, err = _run(["decode", path, "--method", "fast", "--no-figure", "--out", tmp_path / "dec"], capsys)
     assert code == 0, err
     assert sorted(p.name for p in (tmp_path / "dec").iterdir()) == ["calibration.json", "decode.json", "spots.csv"]
-    code, _, err = _run(["reconstruct", path, "--calib", calib, "--method", "fast", "--out", tmp_path / "again"], capsys)
+    code, _, err = _run(["reconstruct", path, "--calib", calib, "--method", "fast", "--out", tmp_path / "again"],
+                        capsys)
     assert code == 0, err
     code, stdout, err = _run(["reconstruct", path, "--calib", calib, "--decoded", tmp_path / "dec", "--out",
                               tmp_path / "reused"], capsys)
