@@ -28,12 +28,16 @@ import numpy as np
 from slbench.score import metrics_dict, surface_scores
 from slbench.suite import Pose, SceneSpec, Suite, apply_overrides, camera_label
 from slio.errors import InputError
+from slio.frame import FrameFormatError
 from slio.jsonable import json_ready
 from slio.progress import Progress, ProgressLine
 from slio.validate import ConfigError
 
 __all__ = ["frame_spec_of", "render_frame", "score_frame", "run_suite", "aggregate", "flat_metrics", "group_key",
-           "FLAT_METRICS", "FrameCounter", "cache_name"]
+           "FLAT_METRICS", "FrameCounter", "cache_name", "RESULTS_FORMAT"]
+
+#: the format of run_suite's results (a results file's "format")
+RESULTS_FORMAT = "slbench-results/1"
 
 #: Per-frame metrics that are aggregated and compared: name -> path in a decoder's result.
 FLAT_METRICS = {
@@ -64,11 +68,17 @@ class FrameCounter:
 
 def cache_name(scene: str, pose: str, camera: str, seed: int, spec) -> str:
     """The frame's cache directory name: readable parts, then 16 hex digits of the sha256 of its spec's
-    digest and slsim's version (a new slsim renders its frames anew)."""
+    digest and slsim's version (a new slsim renders its frames anew). The name is one path component,
+    not hidden, so the frame stays inside the cache whatever built the suite (load_suite checks the
+    names it reads: slbench.suite.check_name); ConfigError otherwise."""
     from importlib import metadata
 
     key = hashlib.sha256(f"{spec.digest} slsim {metadata.version('slsim')}".encode()).hexdigest()[:16]
-    return f"{scene}-{pose}-{camera}-s{seed}-{key}"
+    name = f"{scene}-{pose}-{camera}-s{seed}-{key}"
+    if name.startswith(".") or any(sep in name for sep in ("/", "\\", "\0")):
+        raise ConfigError(f"frame cache: {name!r}: a scene, pose or camera name with a path separator or a leading "
+                          f"dot would put the frame outside the cache")
+    return name
 
 
 def frame_spec_of(suite: Suite, scene: SceneSpec, pose: Pose, camera: str, seed: int):
@@ -129,15 +139,14 @@ def score_frame(frame_dir: Path, methods, *, manual: bool = True, identify_optio
     a decoder method's entry also has "wavelengths" (``_wavelengths``) and surface "points" (per-point
     error after ICP, slbench.score.surface_scores).
     identify_options : slrecon.identify.IdentifyOptions for the decoder (None: its defaults)."""
-    import trimesh
-
     from slrecon.calibrate import truth_calibration
     from slrecon.decode import decode_frame
     from slrecon.inputs import read_frame
+    from slrecon.reconstruct import load_mesh
 
     fd = read_frame(frame_dir)
     calibration = truth_calibration(frame_dir)
-    mesh = trimesh.load(frame_dir / "scene.ply", force="mesh")
+    mesh = load_mesh(frame_dir / "scene.ply")
     out = {}
     for method in methods:
         t0 = time.perf_counter()
@@ -216,12 +225,19 @@ def run_suite(suite: Suite, cache_dir: str | Path, *, progress: FrameCounter | N
                     frame_dir = cache / cache_name(scene.name, pose.name, cam_name, seed, spec)
                     cached = (frame_dir / "frame.json").is_file()
                     render_s = 0.0 if cached else render_frame(spec, frame_dir)
+                    try:
+                        decoders = score_frame(frame_dir, suite.methods, manual=suite.manual,
+                                               identify_options=suite.identify_options())
+                    except FrameFormatError as exc:
+                        if not cached:
+                            raise
+                        raise FrameFormatError(f"{exc}: a damaged frame in the cache (remove {frame_dir.name} "
+                                               f"and it is rendered again)") from None
                     frames.append({"scene": scene.name, "pose": pose.name, "camera": camera, "seed": seed,
                                    "frame": frame_dir.name, "cached": cached, "render_s": render_s,
-                                   "decoders": score_frame(frame_dir, suite.methods, manual=suite.manual,
-                                                           identify_options=suite.identify_options())})
+                                   "decoders": decoders})
                     progress(f"{scene.name}/{pose.name}/{cam_name}/s{seed}{' (cached)' if cached else ''}")
-    return json_ready({"format": "slbench-results/1", "suite": suite.to_dict(), "versions": package_versions(),
+    return json_ready({"format": RESULTS_FORMAT, "suite": suite.to_dict(), "versions": package_versions(),
                         "cache": str(cache),
                         "frames": frames, "aggregate": aggregate(frames),
                         "timings_s": {"total": time.perf_counter() - t0,

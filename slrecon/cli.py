@@ -7,11 +7,17 @@
 Reads the frame's ``image_dn`` when present (else ``image``), the filter set named by the frame
 record (``record.filter_set.spec``: rgb, ms8 or a recorded file) unless ``--filters`` is given, and
 the frame's calibration unless ``--calib`` is given. A bare image file (slrecon.inputs.read_image: a
-16-bit PNG/TIFF, a multi-page TIFF of one page per channel, an (H, W, C) .npy or a one-array .npz)
+16-bit PNG/TIFF, a multi-page TIFF of one page per channel, an (H, W, C) .npy or a one-array .npz, of
+linear values: an 8-bit image is refused, being a gamma-encoded display image)
 records neither, so it needs ``--filters`` and ``--calib``; ``--black-level`` is subtracted from it
 (default 0; a frame records its own). Writes DIR/spots.csv, DIR/decode.json (with the paper's
-detection and identification metrics when the frame has truth) and DIR/decode.png, atomically.
-Bad input prints one line ``slrecon: error: <file>: <field>: ...`` and exits with 2.
+detection and identification metrics when the frame has truth, and what was decoded: the frame, the
+digest of its image, where the calibration came from), DIR/calibration.json (the calibration the
+spots were identified with) and DIR/decode.png, atomically (slrecon.outputs).
+Bad input prints one line ``slrecon: error: <file>: <field>: ...`` and exits with 2. Every command
+checks its ``--out`` before any work: new, or with ``--force`` an output of the same kind this
+project wrote (a decode, a reconstruction, a calibration file; never another file or directory),
+in a writable directory.
 ``--method`` (of every command) is a decoder of slrecon.decode.DECODE_METHODS.
 
     slrecon calibrate TARGET... --out CALIB.json [--board COLSxROWS --square-mm S [--hollow-fraction H]]
@@ -30,10 +36,14 @@ whose board is not found, or fibres seen on too few poses, print ``slrecon: warn
     slrecon reconstruct FRAME_DIR --calib CALIB.json --out DIR [--method ...] [--filters ...]
                    [--image image_dn|image] [--truth-correspondences] [--max-residual-mm 0.5]
                    [--plane-z-mm 100] [--no-mesh] [--force]
+    slrecon reconstruct FRAME_DIR --calib CALIB.json --decoded DECODE_DIR --out DIR [--max-residual-mm 0.5] ...
 
 Decodes the frame with the calibration and triangulates its spots (slrecon.reconstruct): DIR/points.ply,
 points.csv, mesh.ply (unless ``--no-mesh``) and reconstruct.json (counts, residuals, and the
-point-to-surface error against the frame's scene.ply when it has one), atomically.
+point-to-surface error against the frame's scene.ply when it has one), atomically. ``--decoded``
+reuses a decode of this frame written by ``slrecon decode`` (its spots.csv) instead of decoding it
+again: it must be of this frame's image (decode.json's image_sha256) and made with this
+calibration (its calibration.json), else an error; the decoder's options are the decode's.
 
     slrecon truth-calib FRAME_DIR --out CALIB.json [--force]
 
@@ -49,15 +59,18 @@ import sys
 import warnings
 from pathlib import Path
 
-from slio.errors import InputError, OutputExistsError, run_command
+from slio.atomic import check_output
+from slio.errors import InputError, run_command
 from slio.filters import load_filter_set
-from slrecon.calibrate import (CameraCalibrationOptions, Checkerboard, ProjectorCalibrationOptions, calibrate_frames,
-                               truth_calibration)
+from slio.validate import ConfigError, as_float
+from slrecon.calibrate import (CalibrationInputError, CameraCalibrationOptions, Checkerboard,
+                               ProjectorCalibrationOptions, calibrate_frames, truth_calibration)
 from slrecon.decode import DECODE_METHODS, decode_frame
-from slrecon.geometry import load_calibration, save_calibration
+from slrecon.geometry import is_calibration_file, load_calibration, save_calibration
 from slrecon.inputs import IMAGE_SUFFIXES, read_frame, read_image
-from slrecon.outputs import write_outputs
-from slrecon.reconstruct import ReconstructOptions, reconstruct_frame, write_reconstruction
+from slrecon.outputs import DecodeDirectory, is_decode_dir, read_decode, write_outputs
+from slrecon.reconstruct import ReconstructOptions, is_reconstruction_dir, reconstruct_frame, write_reconstruction
+from slrecon.reference import DEFAULT_PLANE_Z_MM
 
 __all__ = ["main", "build_parser"]
 
@@ -117,19 +130,24 @@ def build_parser() -> argparse.ArgumentParser:
                    help="hold the tangential distortion p1, p2 at 0 (a centred lens, e.g. a rigid endoscope)")
     c.add_argument("--force", action="store_true", help="replace --out if it exists")
 
-    r = sub.add_parser("reconstruct", help="decode one frame and triangulate its spots")
+    r = sub.add_parser("reconstruct", help="decode one frame (or reuse its decode) and triangulate its spots")
     r.add_argument("frame", type=Path, help="frame directory")
     r.add_argument("--calib", type=Path, required=True, help="calibration file (or a frame.json)")
     r.add_argument("--out", type=Path, required=True, help="output directory (replaced atomically)")
-    r.add_argument("--method", choices=tuple(DECODE_METHODS), default="ncut",
+    r.add_argument("--decoded", type=Path, default=None, metavar="DIR",
+                   help="triangulate the spots of this decode of the frame (written by slrecon decode with this "
+                        "calibration) instead of decoding it again")
+    r.add_argument("--method", choices=tuple(DECODE_METHODS), default=None,
                    help="the decoder's segmentation (as for decode; default ncut)")
     r.add_argument("--filters", default=None, help="the decoder's filter curves (as for decode)")
-    r.add_argument("--image", choices=("image_dn", "image"), default="image_dn", help="which array to decode")
+    r.add_argument("--image", choices=("image_dn", "image"), default=None,
+                   help="which array to decode (default image_dn)")
     r.add_argument("--truth-correspondences", action="store_true",
                    help="triangulate the frame's true spot positions and fibres instead of decoding")
     r.add_argument("--max-residual-mm", type=float, default=ReconstructOptions.max_residual_mm,
                    help="reject points whose camera and fibre rays pass farther apart (default 0.5 mm)")
-    r.add_argument("--plane-z-mm", type=float, default=100.0, help="the decoder's reference plane depth, mm")
+    r.add_argument("--plane-z-mm", type=float, default=None, help="the decoder's reference plane depth, mm "
+                                                                   "(default 100)")
     r.add_argument("--no-mesh", action="store_true", help="do not write mesh.ply")
     r.add_argument("--force", action="store_true", help="replace --out if it exists")
 
@@ -144,9 +162,31 @@ def _fmt(x: float) -> str:
     return "n/a" if x != x else f"{100 * x:.1f} %"
 
 
+def _positive(args, option: str) -> None:
+    """ConfigError naming ``option`` unless its value is a finite number > 0 (or not given)."""
+    value = getattr(args, option.removeprefix("--").replace("-", "_"))
+    if value is not None:
+        as_float(value, source=option, field="", minimum=0, strict_min=True)
+
+
+def _check_arguments(args) -> None:
+    """The numeric options of ``args``' command, before any work: finite and in range, else a
+    ConfigError naming the option (``--max-residual-mm: expected a number > 0, got -1.0``)."""
+    for option in {"decode": ("--plane-z-mm",), "reconstruct": ("--plane-z-mm", "--max-residual-mm"),
+                   "calibrate": ("--square-mm", "--max-point-residual-mm")}.get(args.command, ()):
+        _positive(args, option)
+    if args.command == "decode" and args.black_level is not None:
+        as_float(args.black_level, source="--black-level", field="", minimum=0)
+    if args.command == "calibrate":
+        fraction = as_float(args.hollow_fraction, source="--hollow-fraction", field="", minimum=0)
+        if fraction >= 1:
+            raise ConfigError(f"--hollow-fraction: expected a fraction >= 0 and < 1 of the square, got {fraction}")
+        if args.min_poses_per_ray < 2:
+            raise ConfigError(f"--min-poses-per-ray: expected an integer >= 2 (a ray needs two points), "
+                              f"got {args.min_poses_per_ray}")
+
+
 def _decode(args) -> str:
-    if not args.plane_z_mm > 0:
-        raise InputError(f"--plane-z-mm: expected a positive depth, got {args.plane_z_mm}")
     filters = load_filter_set(args.filters) if args.filters else None
     calibration = load_calibration(args.calib) if args.calib else None
     if args.frame.suffix.lower() in IMAGE_SUFFIXES and not args.frame.is_dir():
@@ -182,8 +222,11 @@ def _board(args) -> Checkerboard | None:
         raise InputError(f"--board: expected COLSxROWS inner corners (e.g. 9x6), got {args.board!r}")
     if args.square_mm is None:
         raise InputError("--square-mm: needed with --board")
-    return Checkerboard(inner_corners=(int(parts[0]), int(parts[1])), square_mm=args.square_mm,
-                        hollow_fraction=args.hollow_fraction)
+    try:
+        return Checkerboard(inner_corners=(int(parts[0]), int(parts[1])), square_mm=args.square_mm,
+                            hollow_fraction=args.hollow_fraction)
+    except CalibrationInputError as exc:
+        raise ConfigError(f"--board {args.board}: {exc}") from None
 
 
 def _calibrate(args) -> str:
@@ -210,16 +253,34 @@ def _calibrate(args) -> str:
             f"{len(q['uncalibrated_fibres'])} fibres uncalibrated")
 
 
+def _decoded(args) -> DecodeDirectory | None:
+    """The decode --decoded names (read back), refusing the decoder's options beside it: the decode's are used."""
+    if args.decoded is None:
+        return None
+    given = [option for option, value in (("--method", args.method), ("--filters", args.filters),
+                                          ("--image", args.image), ("--plane-z-mm", args.plane_z_mm))
+             if value is not None] + (["--truth-correspondences"] if args.truth_correspondences else [])
+    if given:
+        raise InputError(f"{given[0]}: not with --decoded (the decode's own, recorded in "
+                         f"{args.decoded / 'decode.json'}, is used)")
+    decoded = read_decode(args.decoded)
+    if decoded.summary["image_source"] not in ("image_dn", "image"):
+        raise InputError(f"{args.decoded / 'decode.json'}: image_source: a decode of an image file "
+                         f"({decoded.summary['frame']}); reconstruct reads a frame directory")
+    return decoded
+
+
 def _reconstruct(args) -> str:
-    if not args.plane_z_mm > 0:
-        raise InputError(f"--plane-z-mm: expected a positive depth, got {args.plane_z_mm}")
     opts = ReconstructOptions(max_residual_mm=args.max_residual_mm)
     cal = load_calibration(args.calib)
-    fd = read_frame(args.frame, prefer=args.image)
+    decoded = _decoded(args)
+    image = decoded.summary["image_source"] if decoded is not None else (args.image or "image_dn")
+    plane_z_mm = DEFAULT_PLANE_Z_MM if args.plane_z_mm is None else args.plane_z_mm
+    fd = read_frame(args.frame, prefer=image)
     filters = load_filter_set(args.filters) if args.filters else None
-    rec, faces, summary = reconstruct_frame(fd, cal, method=args.method, filters=filters,
+    rec, faces, summary = reconstruct_frame(fd, cal, method=args.method or "ncut", filters=filters,
                                             truth_correspondences=args.truth_correspondences,
-                                            plane_z_mm=args.plane_z_mm, options=opts)
+                                            plane_z_mm=plane_z_mm, options=opts, decoded=decoded)
     summary["calibration"] = str(args.calib)
     write_reconstruction(rec, args.out, summary=summary, faces=None if args.no_mesh else faces, overwrite=True)
     line = (f"wrote {args.out}: {rec.n_points} points of {summary['n_spots']} spots "
@@ -237,14 +298,19 @@ def _truth_calib(args) -> str:
 
 
 COMMANDS = {"decode": _decode, "calibrate": _calibrate, "reconstruct": _reconstruct, "truth-calib": _truth_calib}
+#: each command's --out: what ``--force`` may replace (a predicate) and its name for the message
+OUTPUTS = {"decode": (is_decode_dir, "decode directory"), "calibrate": (is_calibration_file, "calibration file"),
+           "reconstruct": (is_reconstruction_dir, "reconstruction directory"),
+           "truth-calib": (is_calibration_file, "calibration file")}
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
 
     def command() -> int:
-        if args.out.exists() and not args.force:
-            raise OutputExistsError(f"{args.out}: already exists (use --force to replace it)")
+        _check_arguments(args)  # before any work
+        owned, what = OUTPUTS[args.command]
+        check_output(args.out, force=args.force, owned=owned, what=what)
         print(COMMANDS[args.command](args))
         return 0
 
