@@ -23,7 +23,7 @@ Stages (one module each; numpy in, numpy out, inputs never modified):
 ``decode``      ``decode_frame`` / ``decode_image``: the whole decoder
 ``paper``       the paper's decoder as written (Sections 2.2-2.4, none of our additions): decode method "paper"
 ``outputs``     ``write_outputs``: spots.csv, decode.json (and the figure), atomically
-``figures``     ``plot_decode``: decode.png (matplotlib, imported only when a figure is drawn)
+``figures``     ``plot_decode``: decode.png, drawn with OpenCV (no plotting library)
 ``calibrate``   camera (OpenCV Zhang, checkerboard) and projector (rays through one centre) calibration,
                 a package of one module each (``camera``, ``projector``) and ``frames`` (poses on disk)
 ``reconstruct`` triangulation of identified spots, rejection by ray-ray residual, PLY/CSV/mesh output
@@ -62,31 +62,44 @@ for _module in ("slrecon._preprocess_kernels", "slrecon._identify_kernels", "slr
         raise ImportError(f"{_module} is not built: install the package (`make test`, or `pip install -e .`, "
                           f"which compiles {_module.replace('.', '/')}.pyx with Cython)") from err
 del _module
-from slrecon.preprocess import colour_vectors, remove_specular, smooth, spectral_angle
-from slrecon.segment import SEGMENT_METHODS, Segmentation, SegmentationWarning
-from slrecon.segment import segment as segment_spots
-from slrecon.wavelength import WavelengthLUT
-from slrecon.geometry import Calibration, load_calibration
-from slio.filters import FilterSet, load_filter_set
-from slrecon.reference import ReferencePattern
-from slrecon.identify import Identification, IdentifyOptions
-from slrecon.identify import identify as identify_spots
-from slrecon.metrics import DecodeMetrics, decode_metrics
-from slrecon.inputs import read_frame
-from slrecon.decode import DECODE_METHODS, DecodeResult, decode_frame, decode_image
-from slrecon.outputs import write_outputs
-from slrecon.geometry import CalibrationError, save_calibration
-from slrecon.calibrate import (CalibrationInputError, CalibrationWarning, CameraCalibration, Checkerboard,
-                               PoseSpots, ProjectorCalibration, calibrate_camera, calibrate_frames,
-                               calibrate_projector, calibration_from_results, truth_calibration)
-from slrecon.reconstruct import ReconstructOptions, Reconstruction, reconstruct_frame, triangulate_spots
+#: the public names -> (module, name there), imported on first use (PEP 562), so that a command imports only
+#: the stages it runs (issue 20: ``slrecon decode`` never imports the calibration's scipy.optimize)
+_PUBLIC = {
+    **{n: ("slrecon.preprocess", n) for n in ("colour_vectors", "remove_specular", "smooth", "spectral_angle")},
+    **{n: ("slrecon.segment", n) for n in ("SEGMENT_METHODS", "Segmentation", "SegmentationWarning")},
+    "segment_spots": ("slrecon.segment", "segment"),
+    "WavelengthLUT": ("slrecon.wavelength", "WavelengthLUT"),
+    **{n: ("slrecon.geometry", n) for n in ("Calibration", "load_calibration", "CalibrationError",
+                                             "save_calibration")},
+    **{n: ("slio.filters", n) for n in ("FilterSet", "load_filter_set")},
+    "ReferencePattern": ("slrecon.reference", "ReferencePattern"),
+    **{n: ("slrecon.identify", n) for n in ("Identification", "IdentifyOptions")},
+    "identify_spots": ("slrecon.identify", "identify"),
+    **{n: ("slrecon.metrics", n) for n in ("DecodeMetrics", "decode_metrics")},
+    "read_frame": ("slrecon.inputs", "read_frame"),
+    **{n: ("slrecon.decode", n) for n in ("DECODE_METHODS", "DecodeResult", "decode_frame", "decode_image")},
+    "write_outputs": ("slrecon.outputs", "write_outputs"),
+    **{n: ("slrecon.calibrate", n) for n in (
+        "CalibrationInputError", "CalibrationWarning", "CameraCalibration", "Checkerboard", "PoseSpots",
+        "ProjectorCalibration", "calibrate_camera", "calibrate_frames", "calibrate_projector",
+        "calibration_from_results", "truth_calibration")},
+    **{n: ("slrecon.reconstruct", n) for n in ("ReconstructOptions", "Reconstruction", "reconstruct_frame",
+                                                "triangulate_spots")},
+}
 
-__all__ = ["colour_vectors", "remove_specular", "smooth", "spectral_angle", "SEGMENT_METHODS", "Segmentation",
-           "SegmentationWarning", "segment_spots", "WavelengthLUT", "Calibration", "load_calibration",
-           "FilterSet", "load_filter_set", "ReferencePattern", "Identification", "IdentifyOptions",
-           "identify_spots", "DecodeMetrics", "decode_metrics", "read_frame", "DECODE_METHODS", "DecodeResult",
-           "decode_frame", "decode_image", "write_outputs", "CalibrationError", "save_calibration",
-           "CalibrationInputError", "CalibrationWarning", "CameraCalibration", "Checkerboard", "PoseSpots",
-           "ProjectorCalibration", "calibrate_camera", "calibrate_frames", "calibrate_projector",
-           "calibration_from_results", "truth_calibration", "ReconstructOptions", "Reconstruction", "reconstruct_frame",
-           "triangulate_spots"]
+
+def __getattr__(name: str):
+    """``slrecon.NAME`` for a public name: imported from its module on first use, then kept."""
+    if name not in _PUBLIC:
+        raise AttributeError(f"module 'slrecon' has no attribute {name!r}")
+    module, attribute = _PUBLIC[name]
+    value = getattr(importlib.import_module(module), attribute)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_PUBLIC))
+
+
+__all__ = list(_PUBLIC)

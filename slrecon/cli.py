@@ -65,8 +65,6 @@ from slio.atomic import check_output
 from slio.errors import InputError, run_command
 from slio.filters import load_filter_set
 from slio.validate import ConfigError, as_float
-from slrecon.calibrate import (CalibrationInputError, CameraCalibrationOptions, Checkerboard,
-                               ProjectorCalibrationOptions, calibrate_frames, truth_calibration)
 from slrecon.decode import DECODE_METHODS, decode_frame
 from slrecon.geometry import is_calibration_file, load_calibration, save_calibration
 from slrecon.inputs import IMAGE_SUFFIXES, read_frame, read_image
@@ -215,7 +213,10 @@ def _decode(args) -> str:
     return line + f" ({res.timings_s['total']:.2f} s)"
 
 
-def _board(args) -> Checkerboard | None:
+def _board(args):
+    """The --board / --square-mm / --hollow-fraction checkerboard (slrecon.calibrate.Checkerboard), or None."""
+    from slrecon.calibrate import CalibrationInputError, Checkerboard  # calibration only: scipy.optimize
+
     if args.board is None:
         if args.square_mm is not None:
             raise InputError("--square-mm: needs --board COLSxROWS")
@@ -233,6 +234,8 @@ def _board(args) -> Checkerboard | None:
 
 
 def _calibrate(args) -> str:
+    from slrecon.calibrate import CameraCalibrationOptions, ProjectorCalibrationOptions, calibrate_frames
+
     board = _board(args)
     decode_cal = load_calibration(args.decode_calib) if args.decode_calib else None
     filters = load_filter_set(args.filters) if args.filters else None
@@ -295,6 +298,8 @@ def _reconstruct(args) -> str:
 
 
 def _truth_calib(args) -> str:
+    from slrecon.calibrate import truth_calibration
+
     cal = truth_calibration(args.frame)
     save_calibration(cal, args.out, created_by=f"slsim truth ({args.frame})", overwrite=args.force)
     return f"wrote {args.out}: true calibration of {args.frame} ({cal.n_fibres} rays)"

@@ -133,6 +133,7 @@ def test_an_implausible_calibration_is_refused(frame, calib, tmp_path, capsys, c
 
 def _no_decoding(monkeypatch):
     """Make any decode a test failure: an output problem must be found before the work."""
+    import slrecon.calibrate
     import slrecon.cli
 
     def decode(*args, **kwargs):
@@ -140,7 +141,7 @@ def _no_decoding(monkeypatch):
 
     monkeypatch.setattr(slrecon.cli, "decode_frame", decode)
     monkeypatch.setattr(slrecon.cli, "reconstruct_frame", decode)
-    monkeypatch.setattr(slrecon.cli, "calibrate_frames", decode)
+    monkeypatch.setattr(slrecon.calibrate, "calibrate_frames", decode)  # imported by the command when it runs
 
 
 def _commands(frame: Path, out: Path) -> dict[str, list]:

@@ -7,12 +7,14 @@ import subprocess
 import sys
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
 from tests.conftest import CSV_PROVENANCE
 from slrecon.cli import build_parser, main
 from slrecon.decode import DECODE_METHODS
+from slrecon.figures import CANVAS_PX
 from slrecon.geometry import load_calibration
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -185,17 +187,23 @@ def test_every_command_takes_the_decoders_of_the_method_table(command, capsys):
     assert "--method: invalid choice" in err and "watershed" in err and all(m in err for m in DECODE_METHODS)
 
 
-def test_decode_without_figure_imports_no_plotting_library(frames, tmp_path):
-    """``--no-figure`` (issue 20): matplotlib and skimage are imported only to draw decode.png."""
-    code = ("import sys\n"
-            "from slrecon.cli import main\n"
-            f"code = main(['decode', {str(frames['rgb'])!r}, '--method', 'fast', '--no-figure', '--out', "
-            f"{str(tmp_path / 'o')!r}])\n"
-            "print(code, sorted({m.split('.')[0] for m in sys.modules} & {'matplotlib', 'skimage'}))\n")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
-    assert r.returncode == 0, r.stderr
-    assert r.stdout.splitlines()[-1] == "0 []"
-    assert sorted(p.name for p in (tmp_path / "o").iterdir()) == ["calibration.json", "decode.json", "spots.csv"]
+def test_decode_imports_no_plotting_library(frames, tmp_path):
+    """Issue 20: a decode imports neither matplotlib nor skimage, with the figure (drawn with OpenCV)
+    or without it (``--no-figure``: no decode.png); the figure is the canvas's size."""
+    for flags, figure in (([], True), (["--no-figure"], False)):
+        out = tmp_path / ("figure" if figure else "none")
+        code = ("import sys\n"
+                "from slrecon.cli import main\n"
+                f"code = main(['decode', {str(frames['rgb'])!r}, '--method', 'fast', *{flags!r}, '--out', "
+                f"{str(out)!r}])\n"
+                "print(code, sorted({m.split('.')[0] for m in sys.modules} & {'matplotlib', 'skimage'}))\n")
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+        assert r.returncode == 0, r.stderr
+        assert r.stdout.splitlines()[-1] == "0 []"
+        written = ["calibration.json", "decode.json", *(["decode.png"] if figure else []), "spots.csv"]
+        assert sorted(p.name for p in out.iterdir()) == written
+    picture = cv2.imread(str(tmp_path / "figure" / "decode.png"))
+    assert picture.shape == (CANVAS_PX[1], CANVAS_PX[0], 3) and picture.any()
 
 
 def test_module_entry_point(frames, tmp_path):
