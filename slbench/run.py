@@ -166,12 +166,9 @@ def score_frame(frame_dir: Path, methods, *, manual: bool = True, identify_optio
                        "timings_s": {"decode": decode_s, "reconstruct": rec_s,
                                      "decoder_stages": dict(res.timings_s)}}
     if manual:
-        sp = fd.truth["spots"]
-        vis = np.asarray(sp["status"]) == "visible"
-        uv = np.stack([sp["u_px"], sp["v_px"]], axis=1).astype(np.float64)[vis]
-        fid = np.asarray(sp["fibre_id"], dtype=np.int64)[vis]
+        uv, fid = fd.truth_correspondences()
         counts, surface, rec_s = _reconstruct(calibration, uv, fid, mesh)
-        n = int(vis.sum())
+        n = len(fid)
         out["manual"] = {"decode": {"T_da": n, "T_dm": n, "T_dc": n, "T_ia": n, "T_im": n, "T_ic": n,
                                     "sen_d": 1.0, "pre_d": 1.0, "sen_i": 1.0, "pre_i": 1.0},
                          "reconstruct": counts, "surface": surface,

@@ -103,6 +103,22 @@ class FrameData:
         digest.update(np.asarray(self.channel_scale, dtype=np.float64).tobytes())
         return digest.hexdigest()
 
+    def truth_correspondences(self) -> tuple[np.ndarray, np.ndarray]:
+        """The spots a manual decoding finds (``--truth-correspondences``, slbench's ``manual``): every
+        fibre whose beam axis the camera sees ("visible") and that carries light (a broken fibre, power
+        0, makes no spot): (uv_px (N, 2) float64, fibre_id (N,) int64). FrameFormatError naming the
+        arrays when the frame has no truth."""
+        sp = (self.truth or {}).get("spots") or {}
+        need = ("fibre_id", "u_px", "v_px", "status")
+        if any(k not in sp for k in need):
+            raise FrameFormatError(f"{self.path / 'arrays.npz'}: spot_{'/'.join(need)}: missing "
+                                   f"(--truth-correspondences needs the frame's truth)")
+        seen = np.asarray(sp["status"]) == "visible"
+        if "power_w" in sp:  # frames written before it have no broken fibres to leave out
+            seen &= np.asarray(sp["power_w"], dtype=np.float64) > 0
+        uv = np.stack([sp["u_px"], sp["v_px"]], axis=1).astype(np.float64)
+        return uv[seen], np.asarray(sp["fibre_id"], dtype=np.int64)[seen]
+
     def check_calibration(self, calibration: Calibration) -> None:
         """CalibrationError unless ``calibration`` fits this image's size (CalibrationData.check_image_size)."""
         height, width = self.image.shape[:2]

@@ -264,13 +264,7 @@ def reconstruct_frame(frame, calibration: Calibration, *, method: str = "ncut", 
     method = decoded.method if decoded is not None else method
     summary = {"frame": str(fd.path), "spots": "truth" if truth_correspondences else f"decoder ({method})"}
     if truth_correspondences:
-        sp = (fd.truth or {}).get("spots") or {}
-        if any(k not in sp for k in ("fibre_id", "u_px", "v_px", "status")):
-            raise FrameFormatError(f"{fd.path / 'arrays.npz'}: spot_fibre_id/u_px/v_px/status: missing "
-                                 f"(--truth-correspondences needs the frame's truth)")
-        vis = np.asarray(sp["status"]) == "visible"
-        uv = np.stack([sp["u_px"], sp["v_px"]], axis=1).astype(np.float64)[vis]
-        fid = np.asarray(sp["fibre_id"], dtype=np.int64)[vis]
+        uv, fid = fd.truth_correspondences()
     elif decoded is not None:
         check_decode_of(decoded, fd, calibration)
         uv, fid = decoded.centroids_px, decoded.fibre_id

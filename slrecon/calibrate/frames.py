@@ -97,17 +97,12 @@ def _sl_frame(frame_dir: Path) -> Path | None:
 
 
 def _truth_spots(fd, name: str) -> tuple[PoseSpots, dict[int, float], np.ndarray]:
-    sp = (fd.truth or {}).get("spots") or {}
-    need = ("fibre_id", "u_px", "v_px", "status")
-    if any(k not in sp for k in need):
-        raise FrameFormatError(f"{fd.path / 'arrays.npz'}: spot_{'/'.join(need)}: missing (--truth-correspondences "
-                             f"needs the frame's truth)")
+    uv, seen_id = fd.truth_correspondences()
+    sp = fd.truth["spots"]
     fid = np.asarray(sp["fibre_id"], dtype=np.int64)
-    vis = np.asarray(sp["status"]) == "visible"
-    uv = np.stack([sp["u_px"], sp["v_px"]], axis=1).astype(np.float64)
     wl = dict(zip(fid.tolist(), np.asarray(sp["centre_wavelength_nm"], float).tolist(), strict=True)) \
         if "centre_wavelength_nm" in sp else {}
-    return PoseSpots(name=name, uv_px=uv[vis], fibre_id=fid[vis]), wl, fid
+    return PoseSpots(name=name, uv_px=uv, fibre_id=seen_id), wl, fid
 
 
 def calibrate_frames(targets, *, board: Checkerboard | None = None, truth_correspondences: bool = False,

@@ -14,6 +14,7 @@ import trimesh
 from slrecon.cli import main
 from slio.filters import load_filter_set
 from slrecon.geometry import Calibration, save_calibration
+from slrecon.inputs import read_frame
 from slrecon.reconstruct import (ReconstructOptions, ply_text, reconstruct_frame, surface_error, surface_mesh,
                                  triangulate_spots, write_reconstruction)
 from slrecon.synthetic import render_spots
@@ -302,3 +303,17 @@ def test_a_decode_of_another_frame_or_calibration_is_refused(frame, tmp_path, ca
         assert not out.exists()
     code, _, err = _run(["reconstruct", moved, "--calib", calib, "--decoded", tmp_path / "dec", "--out", out], capsys)
     assert code == 0, err
+
+
+def test_truth_correspondences_leave_out_broken_fibres(frame):
+    """A manual decoding finds the spots it can see: a fibre that carries no light (power 0: broken)
+    has no spot, though its beam axis lands in view ("visible"). Exact: the selection is boolean."""
+    path, _ = frame
+    fd = read_frame(path)
+    spots = fd.truth["spots"]
+    visible = np.flatnonzero(spots["status"] == "visible")
+    broken = visible[:3]
+    spots["power_w"] = np.where(np.isin(spots["fibre_id"], spots["fibre_id"][broken]), 0.0, 1e-3)  # W
+    uv, fibre_id = fd.truth_correspondences()
+    assert set(fibre_id.tolist()) == set(spots["fibre_id"][visible].tolist()) - set(spots["fibre_id"][broken].tolist())
+    np.testing.assert_array_equal(uv[:, 0], spots["u_px"][visible[3:]])
