@@ -1,11 +1,13 @@
 """The error budget (issue 18, part 3): what each modelled imperfection costs the decoders.
 
-The realistic profile (benchmarks/suites/heart_realistic.toml: every effect on) is run through
-slbench, then again with each effect turned off in turn, and once with all of them off (the ideal
-profile on the same views). Per run, camera and decoder (ours ``fast``, the paper's as written
-``paper``, and manual = the truth correspondences): detection and identification Sen / Pre and the
-surface error after ICP, means over the frames; beside the paper's Table 1.
-An effect's cost is the realistic run's score minus the run without it.
+A realistic-profile suite (benchmarks/suites/heart_realistic.toml, the heart phantom, or
+bowel_realistic.toml, the in-vivo bowel: every effect on) is run through slbench, then again with each
+effect it has turned off in turn, and once with all of them off (the ideal profile on the same views).
+Per run, camera and decoder (ours ``fast``, the paper's as written ``paper``, and manual = the truth
+correspondences): detection and identification Sen / Pre and the surface error after ICP, means over
+the frames; beside the paper's Table 1 for the heart phantom (the paper tabulates no in-vivo figures).
+An effect's cost is the realistic run's score minus the run without it. An effect the suite does not
+have (the bowel suite has no estimated calibration: its rig differs from the board set's) is skipped.
 
 Effects (``EFFECTS``: name -> the suite fields that turn it off):
   endoscope optics         sensor = "icx204_endoscope" (the same CCD without cameras/icx204_rigid_endoscope.toml's
@@ -21,8 +23,8 @@ Effects (``EFFECTS``: name -> the suite fields that turn it off):
 
     .venv/bin/python benchmarks/error_budget.py [--cache DIR] [--suite benchmarks/suites/heart_realistic.toml]
 
-Writes results/error_budget_heart.json, results/error_budget_heart.md (the table) and
-results/error_budget_heart.png (identification Sen / Pre and surface error per run, as bars).
+Writes results/error_budget_NAME.json, .md (the table) and .png (identification Sen / Pre and surface
+error per run, as bars), NAME the suite's name without "_realistic" (heart, bowel).
 Frames are cached (slbench's cache, default ~/.cache/slbench/frames): a second run decodes only.
 No parameter is tuned towards the paper's numbers: the distance is what it is.
 """
@@ -54,7 +56,9 @@ EFFECTS = {
     "background light": {("render", "illumination"): "sl"},
     "estimated calibration": {"calibration": None},
 }
-#: the paper's Table 1 (real heart phantom, multispectral camera, 8 frames), means over frames
+#: the paper's Table 1 (real heart phantom, multispectral camera, 8 frames), means over frames: shown beside
+#: the suites of PAPER_SUITES only
+PAPER_SUITES = ("heart_realistic",)
 PAPER = {"automatic": {"sen_i": 0.6874, "pre_i": 0.9670, "surface_mean_mm": 0.88},
          "manual": {"sen_i": 1.0, "pre_i": 1.0, "surface_mean_mm": 0.64}}
 #: how to read the other effects' costs when the realistic run has an estimated calibration
@@ -99,8 +103,14 @@ def means(results: dict) -> dict:
     return out
 
 
-def markdown(runs: dict[str, dict], decoders: list[str], cameras: list[str]) -> str:
-    """One row per run, per camera and decoder: ident. Sen / Pre (%) and mean surface error (mm)."""
+def effects_of(table: dict) -> list[str]:
+    """The effects the suite has on: those whose off-fields change its table."""
+    return [effect for effect in EFFECTS if variant(table, [effect]) != table]
+
+
+def markdown(runs: dict[str, dict], decoders: list[str], cameras: list[str], paper: bool) -> str:
+    """One row per run, per camera and decoder: ident. Sen / Pre (%) and mean surface error (mm); with
+    ``paper``, the paper's Table 1 beside them."""
     head = ["run"] + [f"{'8-band' if c == 'ms8' else 'RGB'} {d}" for c in cameras for d in decoders]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" + "---:|" * (len(head) - 1)]
     for name, scores in runs.items():
@@ -111,7 +121,7 @@ def markdown(runs: dict[str, dict], decoders: list[str], cameras: list[str]) -> 
                 cells.append("" if s is None else f"{100 * s['sen_i']:.1f} / {100 * s['pre_i']:.1f} %, "
                                                   f"{s['surface_mean_mm']:.3f} mm")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    for kind, p in PAPER.items():
+    for kind, p in (PAPER.items() if paper else ()):
         cells = ["" for _ in head[1:]]
         where = [i for i, (c, d) in enumerate((c, d) for c in cameras for d in decoders)
                  if c == "ms8" and d == ("paper" if kind == "automatic" else "manual")]
@@ -132,7 +142,7 @@ def cost_markdown(costs: dict, cameras: list[str], decoders: list[str]) -> str:
     return "\n".join(lines)
 
 
-def figure(runs: dict[str, dict], decoders: list[str], cameras: list[str], path: Path) -> None:
+def figure(runs: dict[str, dict], decoders: list[str], cameras: list[str], path: Path, title: str) -> None:
     """Bars: identification Sen, Pre and surface error per run, one group per camera/decoder."""
     import matplotlib
 
@@ -155,7 +165,7 @@ def figure(runs: dict[str, dict], decoders: list[str], cameras: list[str], path:
             ax.set_ylim(0.5, 1.01)
     handles, labels = axes[0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=len(runs), fontsize=8)
-    fig.suptitle("Error budget, heart phantom: the realistic profile, each effect off, all off (ideal)")
+    fig.suptitle(f"Error budget, {title}: the realistic profile, each effect off, all off (ideal)")
     fig.tight_layout(rect=(0, 0.07, 1, 1))
     tmp = path.with_suffix(".tmp.png")
     fig.savefig(tmp, dpi=110)
@@ -167,14 +177,18 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--suite", type=Path, default=DEFAULT_SUITE)
     parser.add_argument("--cache", type=Path, default=DEFAULT_CACHE)
-    parser.add_argument("--out", type=Path, default=RESULTS / "error_budget_heart.json")
+    parser.add_argument("--out", type=Path, help="results JSON (default results/error_budget_NAME.json)")
     args = parser.parse_args()
     suite_path = args.suite.resolve()
     suite_name = str(suite_path.relative_to(REPO)) if suite_path.is_relative_to(REPO) else str(suite_path)
     table = read_toml(suite_path)
+    short = str(table.get("name", suite_path.stem)).removesuffix("_realistic")
+    args.out = args.out or RESULTS / f"error_budget_{short}.json"
+    paper = table.get("name") in PAPER_SUITES
+    effects = effects_of(table)
     plan = {"realistic": []}
-    plan.update({f"without {effect}": [effect] for effect in EFFECTS})
-    plan["ideal (all off)"] = list(EFFECTS)
+    plan.update({f"without {effect}": [effect] for effect in effects})
+    plan["ideal (all off)"] = effects
     runs, raw = {}, {}
     for name, off in plan.items():
         t0 = time.perf_counter()
@@ -186,21 +200,22 @@ def main() -> int:
     decoders = ["manual"] + [m for m in table["methods"]]
     cameras = list(table["cameras"])
     costs = {effect: {key: {m: runs["realistic"][key][m] - runs[f"without {effect}"][key][m] for m in METRICS
-                            if m in runs["realistic"][key]} for key in runs["realistic"]} for effect in EFFECTS}
-    text = markdown(runs, decoders, cameras) + "\n\nCost of each effect (the realistic run minus the run without it; " \
+                            if m in runs["realistic"][key]} for key in runs["realistic"]} for effect in effects}
+    text = markdown(runs, decoders, cameras, paper) + "\n\nCost of each effect (the realistic run minus the run without it; " \
         "identification Sen in points, mean surface error in mm):\n\n" + cost_markdown(costs, cameras, decoders)
     if "calibration" in table:
         text += "\n\n" + CALIBRATION_NOTE
     print(text)
-    result = {"format": "error-budget/1", "suite": suite_name, "effects": list(EFFECTS),
-              "runs": runs, "cost_of_each_effect": costs, "paper_table1_mean": PAPER, "details": raw,
+    result = {"format": "error-budget/1", "suite": suite_name, "effects": effects,
+              "runs": runs, "cost_of_each_effect": costs, "paper_table1_mean": PAPER if paper else None, "details": raw,
               "machine": platform.platform()}
     write_file_atomic(args.out, json.dumps(result, indent=1) + "\n")
-    write_file_atomic(args.out.with_suffix(".md"), "# Error budget: heart phantom\n\n"
+    title = str(table.get("description", short)).split(",")[0]
+    write_file_atomic(args.out.with_suffix(".md"), f"# Error budget: {title}\n\n"
                       f"`.venv/bin/python benchmarks/error_budget.py` ({args.suite.name}); identification Sen / Pre "
                       "and mean surface error after ICP, means over frames; decoded and reconstructed with "
                       f"{_calibration_note(table)}.\n\n" + text + "\n")
-    figure(runs, decoders, cameras, args.out.with_suffix(".png"))
+    figure(runs, decoders, cameras, args.out.with_suffix(".png"), title)
     print(f"wrote {args.out} (.md, .png)")
     return 0
 
