@@ -13,6 +13,7 @@ paper's device; the ranges are the project's judgement of what such a device cou
   residual aberration blur   cameras/icx204_rigid_endoscope.toml [optics] aberration_sigma_um
   lateral colour             the same file, lateral_ca_per_nm
   fibre transmission spread  probes/realistic.toml transmission_spread
+  GRIN pupil aberration      probes/realistic.toml grin_pupil_aberration_mm
   white light left on        render.white_light_power_w (the endoscope light during SL capture)
   read noise                 the sensor's read_noise_e (sensor_set)
   optics transmission        the endoscope + coupler transmission (sensor_set optics_transmission)
@@ -69,6 +70,8 @@ ASSUMPTIONS = (
                "0 to 1 % magnification difference over 420-750 nm: a corrected to a poorly corrected relay"),
     Assumption("fibre transmission spread", "probe", "transmission_spread", 0.15, (0.05, 0.30),
                "5-30 % relative std of fibre throughput in an incoherent multimode bundle"),
+    Assumption("GRIN pupil aberration", "probe", "grin_pupil_aberration_mm", 2.5, (0.0, 10.0),
+               "0-10 mm per tan^2(theta): beams from one point to field-edge crossings 0.4 mm off the centre"),
     Assumption("white light left on", "render", "white_light_power_w", 0.5, (0.1, 2.0),
                "0.1-2 W at the tip: a dimmed to a full xenon/LED endoscope light"),
     Assumption("read noise", "sensor_set", "read_noise_e", 12.0, (8.0, 20.0),

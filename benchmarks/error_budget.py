@@ -14,7 +14,8 @@ Effects (``EFFECTS``: name -> the suite fields that turn it off):
                            blur, lateral colour and field stop, slsim.optics; cos^4 vignetting is in both:
                            the geometry's there, the optics' here)
   oblique incidence        render.oblique_incidence = false (slsim.render.DiffusionTerm)
-  probe imperfections      probe = "paper" (probes/realistic.toml's transmission spread and damaged fibres)
+  fibre imperfections      probe_set: no transmission spread, no damaged fibres (probes/realistic.toml's)
+  probe pupil aberration   probe_set: grin_pupil_aberration_mm = 0 (all beams from one centre again)
   background light         render.illumination = "sl" (the endoscope's white light left on)
   estimated calibration    no ``calibration`` field: each frame's true calibration instead of
                            benchmarks/calibrations/heart_realistic_ms8.json (benchmarks/make_calibration.py:
@@ -52,7 +53,8 @@ DEFAULT_SUITE = REPO / "benchmarks" / "suites" / "heart_realistic.toml"
 EFFECTS = {
     "endoscope optics": {"sensor": "icx204_endoscope"},
     "oblique incidence": {("render", "oblique_incidence"): False},
-    "probe imperfections": {"probe": "paper"},
+    "fibre imperfections": {("probe_set", "transmission_spread"): 0.0, ("probe_set", "damaged_fibres"): []},
+    "probe pupil aberration": {("probe_set", "grin_pupil_aberration_mm"): 0.0},
     "background light": {("render", "illumination"): "sl"},
     "estimated calibration": {"calibration": None},
 }
@@ -66,9 +68,10 @@ CALIBRATION_NOTE = (
     "The runs without one of the other effects keep the realistic profile's estimated calibration, which was "
     "estimated through the endoscope optics and with the realistic probe (benchmarks/make_calibration.py); it is "
     "not estimated again for each run. So \"without endoscope optics\" decodes the plain CCD's frames with a "
-    "calibration that fits the endoscope's (its distortion and principal point), and \"without probe "
+    "calibration that fits the endoscope's (its distortion and principal point), \"without fibre "
     "imperfections\" lights the damaged fibres, which the calibration has no ray for (they cannot be "
-    "identified): those two costs are partly the mismatch's.")
+    "identified), and \"without probe pupil aberration\" moves the rays the calibration fitted: those costs "
+    "are partly the mismatch's.")
 METRICS = ("sen_d", "pre_d", "sen_i", "pre_i", "surface_mean_mm")
 
 

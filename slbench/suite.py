@@ -8,6 +8,7 @@ A suite file::
     sensor_set = { read_noise_e = 24.0 }     # optional slsim.sensor.SensorConfig fields overriding the sensor's
     exposure_ms = 10.0                  # optional; default auto-exposure
     probe = "paper"                     # optional: a probe in probes/ or a probe TOML file (default the paper's)
+    probe_set = { grin_pupil_aberration_mm = 0.0 }   # optional slsim.projector.ProjectorConfig fields overriding the probe's
     capture = { mode = "sequential" }   # optional slsim.settings.CaptureSettings fields (default: auto)
     render = { max_depth = 4 }          # optional slsim.settings.RenderSettings fields but spp and seed
     spp = 4
@@ -131,6 +132,7 @@ class Suite:
     identify: tuple[tuple[str, Any], ...] = ()
     sensor_set: tuple[tuple[str, Any], ...] = ()
     probe: str | None = None
+    probe_set: tuple[tuple[str, Any], ...] = ()
     capture: tuple[tuple[str, Any], ...] = ()
     render: tuple[tuple[str, Any], ...] = ()
     #: (camera label, calibration file path, its sha256) per camera; () = each frame's true calibration
@@ -159,6 +161,20 @@ class Suite:
         except InputError as exc:
             raise ConfigError(f"{self.source}: sensor_set: {exc}") from None
 
+    def probe_config(self):
+        """The probe of the frames: ``probe`` (None: the paper's) with the ``probe_set`` fields, as a
+        slsim.projector.ProjectorConfig; without probe_set the name or file itself (``probe``)."""
+        from dataclasses import replace
+
+        from slsim.projector import load_probe
+
+        if not self.probe_set:
+            return self.probe
+        try:
+            return replace(load_probe(self.probe or "paper"), **dict(self.probe_set))
+        except InputError as exc:
+            raise ConfigError(f"{self.source}: probe_set: {exc}") from None
+
     def identify_options(self):
         """slrecon.identify.IdentifyOptions with the suite's ``identify`` fields (None: the decoder's defaults)."""
         from slrecon.identify import IdentifyOptions
@@ -174,7 +190,8 @@ class Suite:
                 "exposure_ms": self.exposure_ms, "spp": self.spp, "width_px": self.width_px,
                 "height_px": self.height_px, "methods": list(self.methods), "seeds": list(self.seeds),
                 "manual": self.manual, "tolerance": dict(self.tolerance), "identify": dict(self.identify),
-                "sensor_set": dict(self.sensor_set), "probe": self.probe, "capture": dict(self.capture),
+                "sensor_set": dict(self.sensor_set), "probe": self.probe,
+                **({"probe_set": dict(self.probe_set)} if self.probe_set else {}), "capture": dict(self.capture),
                 "render": dict(self.render),
                 "calibration": None if not self.calibration else
                 {label: {"file": Path(file).name, "sha256": digest} for label, file, digest in self.calibration},
@@ -364,15 +381,15 @@ def load_suite(path: str | Path) -> Suite:
 
 def suite_from_table(data: dict, path: Path) -> Suite:
     """Validate a suite table (a suite file's content; relative paths are relative to ``path``)."""
-    from slsim.projector import load_probe
+    from slsim.projector import ProjectorConfig, load_probe
     from slsim.sensor import SensorConfig, load_sensor
     from slsim.settings import CaptureSettings, RenderSettings
 
     src = str(path)
     check_keys(data, source=src, section="", required=("name", "scene", "cameras"),
                optional=("sensor", "sensor_set", "exposure_ms", "spp", "width_px", "height_px", "methods", "seeds",
-                         "manual", "tolerance", "identify", "description", "probe", "capture", "render",
-                         "calibration"))
+                         "manual", "tolerance", "identify", "description", "probe", "probe_set", "capture",
+                         "render", "calibration"))
     if not isinstance(data["scene"], list) or not data["scene"]:
         raise ConfigError(f"{src}: scene: expected one or more [[scene]] tables")
     scenes = tuple(_scene(t, source=path, field=f"scene[{i}]") for i, t in enumerate(data["scene"]))
@@ -408,6 +425,11 @@ def suite_from_table(data: dict, path: Path) -> Suite:
         if probe.endswith(".toml") and not Path(probe).is_absolute():
             probe = str(path.parent / probe)
         load_probe(probe)  # names the probe file and field
+    probe_set = data.get("probe_set", {})
+    if not isinstance(probe_set, dict):
+        raise ConfigError(f"{src}: probe_set: expected a table of probe fields, got {probe_set!r}")
+    check_keys(probe_set, source=src, section="probe_set", required=(),
+               optional=tuple(f.name for f in fields(ProjectorConfig)))
     capture = _settings(CaptureSettings, data.get("capture", {}), src, "capture", skip=())
     render = _settings(RenderSettings, data.get("render", {}), src, "render", skip=("spp", "seed"))
     cameras = tuple(_camera(c, path) for c in _str_list(data, "cameras", source=src))
@@ -415,7 +437,8 @@ def suite_from_table(data: dict, path: Path) -> Suite:
         _calibration(data["calibration"], source=path, cameras=cameras, size=_frame_size(sensor, size))
     suite = Suite(name=str(data["name"]), source=path, scenes=scenes, calibration=calibration,
                   identify=_identify(data.get("identify", {}), src),
-                  probe=probe, capture=tuple(capture.items()), render=tuple(render.items()),
+                  probe=probe, probe_set=tuple(probe_set.items()), capture=tuple(capture.items()),
+                  render=tuple(render.items()),
                   cameras=cameras,
                   sensor=sensor, sensor_set=tuple(sensor_set.items()),
                   exposure_ms=None if exposure is None else as_float(exposure, source=src, field="exposure_ms",
@@ -426,4 +449,5 @@ def suite_from_table(data: dict, path: Path) -> Suite:
                   seeds=tuple(as_int(s, source=src, field=f"seeds[{i}]", minimum=0) for i, s in enumerate(seeds)),
                   manual=manual, tolerance=tuple((str(k), str(v)) for k, v in tolerance.items()))
     suite.sensor_config()  # a bad sensor_set value fails here, naming the field
+    suite.probe_config()  # and a bad probe_set value here
     return suite

@@ -17,6 +17,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from slio.validate import ConfigError
 from slsim.grid import WAVELENGTH_BINS, WAVELENGTH_GRID_NM, WAVELENGTH_MAX_NM, WAVELENGTH_MIN_NM, WAVELENGTH_STEP_NM
 from slsim.projector import N_RINGS, Projector
 from slsim.scene import Rig, Scene
@@ -54,20 +55,15 @@ class BeamLattice:
         self.inv_support2 = float(1.0 / projector.support_radius**2)
         self.inv_norm = float(1.0 / projector.profile_norm)
         self.lattice = mi.Int32(projector.lattice_table)
+        # pupil aberration: each beam leaves from the axis at its own z (Projector.beam_origin_z_mm)
+        self.origin_z = None if projector.is_central else mi.Float(projector.beam_origin_z_mm.astype(np.float32))
         powered = np.where(projector.fibre_power_w > 0, np.arange(len(projector.fibre_power_w)), -1)
         self.powered = mi.Int32(powered.astype(np.int32))
         self.spectra = mi.Float(projector.fibre_spectra_w_per_nm.astype(np.float32).ravel())
 
-    def nearest_beam(self, direction: mi.Vector3f, active: mi.Bool, within_support: bool = True):
-        """World direction from the projector centre (any length) -> (fibre id, rho^2, valid).
-
-        The nearest point of the hexagonal tangent-plane lattice by cube rounding of axial
-        coordinates; rho is the offset from that beam's axis over the support radius. valid: a
-        powered fibre is nearest and, with ``within_support``, the direction lies inside its beam.
-        """
-        lx, ly, lz = (dr.dot(direction, a) for a in self.axes)
-        active = active & (lz > 1e-6 * dr.norm(direction))
-        tx, ty = lx / lz, ly / lz
+    def _lattice_point(self, tx: mi.Float, ty: mi.Float, active: mi.Bool):
+        """Tangent-plane point -> (q, r, active): the nearest lattice point by cube rounding of axial
+        coordinates (as projector.xy_to_nearest_axial), active where it lies inside the hexagon."""
         r_f = ty / (self.pitch * _SQRT3_2)
         q_f = tx / self.pitch - 0.5 * r_f
         s_f = -q_f - r_f
@@ -77,9 +73,25 @@ class BeamLattice:
         fix_r = ~fix_q & (dr_ > ds)
         q = dr.select(fix_q, -r - s, q)
         r = dr.select(fix_r, -q - s, r)
-        active &= (dr.abs(q) <= N_RINGS) & (dr.abs(r) <= N_RINGS) & (dr.abs(q + r) <= N_RINGS)
-        index = mi.UInt32(q + N_RINGS) + (2 * N_RINGS + 1) * mi.UInt32(r + N_RINGS)
-        fibre = dr.gather(mi.Int32, self.lattice, index, active)
+        return q, r, active & (dr.abs(q) <= N_RINGS) & (dr.abs(r) <= N_RINGS) & (dr.abs(q + r) <= N_RINGS)
+
+    @staticmethod
+    def _index(q: mi.Float, r: mi.Float) -> mi.UInt32:
+        """Index of lattice point (q, r) in ``lattice`` (Projector.lattice_table)."""
+        return mi.UInt32(q + N_RINGS) + (2 * N_RINGS + 1) * mi.UInt32(r + N_RINGS)
+
+    def nearest_beam(self, direction: mi.Vector3f, active: mi.Bool, within_support: bool = True):
+        """World direction from the beam origin (``origin_for``; any length) -> (fibre id, rho^2, valid).
+
+        The nearest point of the hexagonal tangent-plane lattice by cube rounding of axial
+        coordinates; rho is the offset from that beam's axis over the support radius. valid: a
+        powered fibre is nearest and, with ``within_support``, the direction lies inside its beam.
+        """
+        lx, ly, lz = (dr.dot(direction, a) for a in self.axes)
+        active = active & (lz > 1e-6 * dr.norm(direction))
+        tx, ty = lx / lz, ly / lz
+        q, r, active = self._lattice_point(tx, ty, active)
+        fibre = dr.gather(mi.Int32, self.lattice, self._index(q, r), active)
         active &= fibre >= 0
         fibre = dr.gather(mi.Int32, self.powered, mi.UInt32(dr.select(active, fibre, 0)), active)
         active &= fibre >= 0
@@ -88,8 +100,26 @@ class BeamLattice:
         rho2 = (ox * ox + oy * oy) * self.inv_support2
         return fibre, rho2, (active & (rho2 < 1.0)) if within_support else active
 
+    def origin_for(self, p: mi.Point3f, active: mi.Bool) -> mi.Point3f:
+        """Where the light reaching world points ``p`` leaves the probe: the projector centre, or with
+        pupil aberration the origin of the beam nearest ``p`` seen from the origin of the beam nearest
+        it seen from the centre (the first two of Projector.beam_of_points' three lookups;
+        ``nearest_beam`` of ``p`` minus this origin is the third)."""
+        if self.origin_z is None:
+            return self.centre
+        lx, ly, lz = (dr.dot(mi.Vector3f(p - self.centre), a) for a in self.axes)
+        z0 = mi.Float(0.0)
+        for _ in range(2):
+            depth = lz - z0
+            ok = active & (depth > 1e-6 * dr.abs(lz) + 1e-6)
+            q, r, ok = self._lattice_point(lx / depth, ly / depth, ok)
+            fibre = dr.gather(mi.Int32, self.lattice, self._index(q, r), ok)
+            ok &= fibre >= 0
+            z0 = dr.select(ok, dr.gather(mi.Float, self.origin_z, mi.UInt32(dr.select(ok, fibre, 0)), ok), 0.0)
+        return self.centre + self.axes[2] * z0
+
     def intensity(self, direction: mi.Vector3f, wavelengths: mi.Spectrum, active: mi.Bool) -> mi.Spectrum:
-        """I(d, lambda) in W/(sr nm) for unit world directions leaving the projector centre.
+        """I(d, lambda) in W/(sr nm) for unit world directions leaving the beam origin (``origin_for``).
 
         I = S_i(lambda) f(rho) / (norm cos^3 theta), as ``Projector.intensity_w_per_sr_nm``.
         """
@@ -102,7 +132,8 @@ class BeamLattice:
 
 
 class ProjectorEmitter(mi.Emitter):
-    """The probe as one Mitsuba emitter: a point at the projector centre with 127 narrow beams."""
+    """The probe as one Mitsuba emitter: 127 narrow beams from the projector centre (with pupil
+    aberration each from its own point on the axis, BeamLattice.origin_for)."""
 
     def __init__(self, props: mi.Properties, projector: Projector | None = None, rig: Rig | None = None):
         super().__init__(props)
@@ -111,11 +142,12 @@ class ProjectorEmitter(mi.Emitter):
 
     def sample_direction(self, it, sample, active=True):
         ds = dr.zeros(mi.DirectionSample3f)
-        to_emitter = mi.Vector3f(self.beams.centre - it.p)
+        origin = self.beams.origin_for(it.p, mi.Bool(active))
+        to_emitter = mi.Vector3f(origin - it.p)
         dist2 = dr.squared_norm(to_emitter)
         ds.dist = dr.sqrt(dist2)
         ds.d = to_emitter / ds.dist
-        ds.p = self.beams.centre
+        ds.p = origin
         ds.time = it.time
         ds.pdf = 1.0
         ds.delta = True
@@ -280,8 +312,11 @@ def build_scene(scene: Scene, projector: Projector, settings: RenderSettings,
             emitter = ProjectorEmitter(mi.Properties(), projector, scene.rig)
             keep_alive.append(emitter)
             d["projector"] = emitter
-        else:
+        elif projector.is_central:
             d.update(_spot_emitters(projector, scene.rig))
+        else:
+            raise ConfigError(f"render.emitter = {settings.emitter!r}: the 127 spot emitters all sit at the "
+                              f"projector centre; a probe with grin_pupil_aberration_mm needs emitter = 'projector'")
     if settings.illumination != "sl":
         d["white_light"] = white_light(settings)
     if sensor is not None:

@@ -59,6 +59,11 @@ class ProjectorConfig:
     #: transmission_seed; on top of damaged_fibres. A modelled assumption (the paper's probe is not measured)
     transmission_spread: float = 0.0
     transmission_seed: int = 0
+    #: pupil spherical aberration of the GRIN lens: beam i leaves from the optical axis at
+    #: z_i = grin_pupil_aberration_mm * tan^2(theta_i) (theta_i its field angle), not from one centre,
+    #: so the rays do not meet in one point (0: an ideal lens, the paper's inverse pinhole model). A
+    #: modelled assumption (the paper's lens is not characterised); written in the record only when on
+    grin_pupil_aberration_mm: float = 0.0
 
     def __post_init__(self) -> None:
         check_finite_fields(self, "projector")
@@ -76,6 +81,9 @@ class ProjectorConfig:
         if not 0 <= self.transmission_spread <= 2:
             raise ConfigError(f"projector.transmission_spread: expected a relative standard deviation 0..2, "
                               f"got {self.transmission_spread}")
+        if not abs(self.grin_pupil_aberration_mm) <= 20.0:
+            raise ConfigError(f"projector.grin_pupil_aberration_mm: expected -20..20 mm (the beams' axial crossing "
+                              f"shift per tan^2 of the field angle), got {self.grin_pupil_aberration_mm}")
         if self.core_diameter_um > self.array_pitch_um:
             raise ConfigError(f"projector.core_diameter_um: expected <= array_pitch_um "
                               f"({self.array_pitch_um}), got {self.core_diameter_um}")
@@ -94,6 +102,8 @@ class ProjectorConfig:
         d["damaged_fibres"] = [list(p) for p in self.damaged_fibres]
         if d["fibre_map_file"] is None:
             del d["fibre_map_file"]
+        if d["grin_pupil_aberration_mm"] == 0.0:  # records (and their digests) of ideal lenses stay as they were
+            del d["grin_pupil_aberration_mm"]
         return d
 
 
@@ -342,6 +352,44 @@ class Projector:
         d = np.column_stack([self.beam_tangent, np.ones(N_FIBRES)])
         return d / np.linalg.norm(d, axis=1, keepdims=True)
 
+    @property
+    def is_central(self) -> bool:
+        """True when every beam leaves from the projector centre (no pupil aberration)."""
+        return self.config.grin_pupil_aberration_mm == 0.0
+
+    @cached_property
+    def beam_origin_z_mm(self) -> np.ndarray:
+        """(127,) where each beam axis crosses the optical axis, z in the projector frame, mm:
+        ``grin_pupil_aberration_mm`` x tan^2(field angle) (all 0 for an ideal lens)."""
+        return self.config.grin_pupil_aberration_mm * np.sum(self.beam_tangent ** 2, axis=1)
+
+    def beam_axes(self, centre_mm: np.ndarray, rotation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The 127 beam axes placed by a rig (projector centre (3,), camera-from-projector rotation
+        (3, 3)): (origins (127, 3) mm, unit directions (127, 3)), in the rig's frame."""
+        origin_local = np.zeros((N_FIBRES, 3))
+        origin_local[:, 2] = self.beam_origin_z_mm
+        return np.asarray(centre_mm, float) + origin_local @ np.asarray(rotation).T, self.beam_direction @ rotation.T
+
+    def beam_of_points(self, local_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Points in the projector frame (N, 3), mm -> (fibre id (N,) int, -1 for none; rho (N,) =
+        angular offset from that fibre's axis, seen from its origin, / support radius).
+
+        With pupil aberration the nearest beam seen from the centre is looked up, then the lookup is
+        repeated from that beam's origin (its crossing of the axis), and once more from the origin of
+        the beam found then, which gives the fibre and rho: exact wherever the last two lookups agree
+        (the second moves a point by the few-um difference of neighbouring beams' origins, so they
+        differ only in the dark gap between beams). The render's BeamLattice.origin_for does the same.
+        Points behind the origin get no beam.
+        """
+        local_mm = np.asarray(local_mm, dtype=np.float64)
+        depth = local_mm[:, 2]
+        fibre, rho = self.nearest_beam(local_mm[:, :2] / np.where(depth > 0, depth, 1.0)[:, None])
+        if not self.is_central:
+            for _ in range(2):
+                depth = local_mm[:, 2] - np.where(fibre >= 0, self.beam_origin_z_mm[np.maximum(fibre, 0)], 0.0)
+                fibre, rho = self.nearest_beam(local_mm[:, :2] / np.where(depth > 0, depth, 1.0)[:, None])
+        return np.where(depth > 0, fibre, -1), rho
+
     @cached_property
     def lattice_table(self) -> np.ndarray:
         """(13 * 13,) int32: fibre id at lattice point (q + 6) + 13 (r + 6), -1 where there is none."""
@@ -364,6 +412,8 @@ class Projector:
 
         I(d, lambda) = weight(d) S_i(lambda) with weight = f(rho) / (norm cos^3 theta): the cos^3
         converts tangent-plane area to solid angle, so each beam carries exactly its fibre's power.
+        Directions from the beam's origin: the centre of a central probe (``is_central``); with pupil
+        aberration, from the origin ``beam_of_points`` finds.
         """
         direction = np.asarray(direction, dtype=np.float64)
         cos_theta = direction[:, 2]

@@ -87,10 +87,8 @@ class DiffusionTerm:
 
     def __init__(self, mscene: mi.Scene, scene: Scene, projector: Projector, filter_set: FilterSet, *,
                  oblique: bool = True):
-        R = scene.rig.rotation
-        directions = projector.beam_direction @ R.T
-        origin = scene.rig.centre_mm
-        rays = mi.Ray3f(mi.Point3f(*(np.full(len(directions), float(v), np.float32) for v in origin)),
+        origins, directions = projector.beam_axes(scene.rig.centre_mm, scene.rig.rotation)
+        rays = mi.Ray3f(mi.Point3f(*(origins[:, k].astype(np.float32) for k in range(3))),
                         mi.Vector3f(*(directions[:, k].astype(np.float32) for k in range(3))))
         si = mscene.ray_intersect(rays)
         meshes = {int(m.id()[5:]): m for m in mscene.shapes()}  # build_scene's keys are "shapeNN"
@@ -375,7 +373,7 @@ class _FibreEstimator:
         si = self.mscene.ray_intersect(mi.Ray3f(origin, direction))
         # the fibre whose beam lights the primary hit; inside a medium's shape light also arrives from
         # beside the beam, so there the nearest beam counts (its neighbours are left to the defensive part)
-        fibre, rho2, lit = self.beams.nearest_beam(mi.Vector3f(si.p - self.beams.centre),
+        fibre, rho2, lit = self.beams.nearest_beam(mi.Vector3f(si.p - self.beams.origin_for(si.p, si.is_valid())),
                                                    si.is_valid() & self.sl_on, within_support=False)
         lit &= (rho2 < 1.0) | (si.is_medium_transition() if self.has_media else False)
         # deterministic mixture (Veach's balance heuristic with fixed counts): of the 4 wavelengths,

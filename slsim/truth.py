@@ -1,7 +1,8 @@
 """Ground truth by exact ray casting on the scene meshes, independent of the renderer.
 
-Per fibre: where its beam axis hits the scene, where that point projects in the image and whether
-the camera sees it. Per pixel (through the pixel centre): depth, normal and the fibre whose beam
+Per fibre: where its beam axis hits the scene (from the beam's origin: the projector centre, or
+with the GRIN lens's pupil aberration a point on the axis of its own), where that point projects in
+the image and whether the camera sees it. Per pixel (through the pixel centre): depth, normal and the fibre whose beam
 lights it directly. Plus the true calibration of camera and projector. Ray casting is trimesh
 (Embree through embreex when installed); hit points of beam axes are refined in float64.
 """
@@ -33,7 +34,7 @@ class SpotTruth:
     uv_px: np.ndarray                 # (127, 2) projected hit point (OpenCV pixels); NaN if missed
     status: np.ndarray                # (127,) int index into SPOT_STATUS
     incidence_deg: np.ndarray         # (127,) angle between the beam and the surface normal
-    range_mm: np.ndarray              # (127,) projector centre to hit point
+    range_mm: np.ndarray              # (127,) beam origin (the projector centre for an ideal lens) to hit point
 
     def table(self) -> dict[str, np.ndarray]:
         """Column name -> (127,) array, the layout written to spots.csv."""
@@ -54,14 +55,37 @@ class PixelTruth:
     label: np.ndarray      # (H, W) int16 fibre lighting the pixel's surface point directly; -1: none
 
 
+#: the range (mm from each beam's origin) at which the central model of a probe with pupil aberration
+#: points each ray through its beam: the paper's working distance (~10 cm)
+CENTRAL_MODEL_RANGE_MM = 100.0
+
+
+def central_model(origins_mm: np.ndarray, directions: np.ndarray,
+                  range_mm: float = CENTRAL_MODEL_RANGE_MM) -> tuple[np.ndarray, np.ndarray]:
+    """The inverse pinhole model (the paper's, Section 2.1) of beams that do not meet in one point:
+    the point nearest all axes (least squares: sum_i (I - d_i d_i^T) (c - o_i) = 0) and, from it, the
+    unit direction to each axis' point at ``range_mm``. (origins (N, 3), unit directions (N, 3)) ->
+    (centre (3,), directions (N, 3)); an approximation of what a perfect board calibration at the
+    working distance finds, since such a model cannot hold every ray exactly."""
+    normal_plane = np.eye(3)[None] - directions[:, :, None] * directions[:, None, :]  # (N, 3, 3)
+    centre = np.linalg.solve(normal_plane.sum(axis=0), np.einsum("nij,nj->i", normal_plane, origins_mm))
+    towards = origins_mm + range_mm * directions - centre
+    return centre, towards / np.linalg.norm(towards, axis=1, keepdims=True)
+
+
 def true_calibration(camera: CameraConfig, projector: Projector, scene: Scene) -> dict:
     """The calibration a perfect calibration procedure would find (camera frame, mm): the frame's
-    ``calibration`` (slio.calibration)."""
+    ``calibration`` (slio.calibration). The paper's projector model has all rays through one
+    centre: a probe with pupil aberration gets its ``central_model``, which no longer holds every
+    ray exactly (manual decoding then has a model error, as the paper's real calibration had)."""
     R = scene.rig.rotation
+    if projector.is_central:
+        centre, directions = scene.rig.centre_mm, projector.beam_direction @ R.T  # (127, 3) unit, camera frame
+    else:
+        centre, directions = central_model(*projector.beam_axes(scene.rig.centre_mm, R))
     return simulated_calibration(image_size_px=(camera.width_px, camera.height_px), K=camera.K,
                                  distortion=camera.distortion,  # OpenCV order k1 k2 p1 p2 k3
-                                 projector_centre_mm=scene.rig.centre_mm, projector_rotation=R,
-                                 ray_direction=projector.beam_direction @ R.T,  # (127, 3) unit, camera frame
+                                 projector_centre_mm=centre, projector_rotation=R, ray_direction=directions,
                                  centre_wavelength_nm=projector.centre_wavelength_nm)
 
 
@@ -89,19 +113,19 @@ def _unoccluded(mesh: trimesh.Trimesh, origin: np.ndarray, points: np.ndarray) -
 
 def spot_truth(scene: Scene, camera: CameraConfig, projector: Projector,
                mesh: trimesh.Trimesh | None = None) -> SpotTruth:
-    """Trace each fibre's beam axis from the projector centre into the scene."""
+    """Trace each fibre's beam axis from its origin (the projector centre, or with pupil aberration its
+    own point on the axis: Projector.beam_axes) into the scene."""
     mesh = scene.combined_mesh() if mesh is None else mesh
-    centre = scene.rig.centre_mm
-    directions = projector.beam_direction @ scene.rig.rotation.T
-    tri, _ = _first_hits(mesh, np.broadcast_to(centre, directions.shape), directions)
+    origins, directions = projector.beam_axes(scene.rig.centre_mm, scene.rig.rotation)
+    tri, _ = _first_hits(mesh, origins, directions)
     hit = np.full((N_FIBRES, 3), np.nan)
     incidence = np.full(N_FIBRES, np.nan)
     hits = tri >= 0
     # exact float64 intersection with the plane of the hit triangle
     normal = mesh.face_normals[tri[hits]]
     vertex = mesh.vertices[mesh.faces[tri[hits], 0]]
-    t = np.einsum("ij,ij->i", vertex - centre, normal) / np.einsum("ij,ij->i", directions[hits], normal)
-    hit[hits] = centre + t[:, None] * directions[hits]
+    t = np.einsum("ij,ij->i", vertex - origins[hits], normal) / np.einsum("ij,ij->i", directions[hits], normal)
+    hit[hits] = origins[hits] + t[:, None] * directions[hits]
     incidence[hits] = np.degrees(np.arccos(np.abs(np.einsum("ij,ij->i", directions[hits], normal))))
     uv = np.full((N_FIBRES, 2), np.nan)
     uv[hits] = camera.project(hit[hits])
@@ -115,7 +139,7 @@ def spot_truth(scene: Scene, camera: CameraConfig, projector: Projector,
     status[hits & seen & inside] = SPOT_STATUS.index("visible")
     return SpotTruth(centre_wavelength_nm=projector.centre_wavelength_nm, bandwidth_nm=projector.bandwidth_nm,
                      power_w=projector.fibre_power_w, hit_mm=hit, uv_px=uv, status=status,
-                     incidence_deg=incidence, range_mm=np.linalg.norm(hit - centre, axis=1))
+                     incidence_deg=incidence, range_mm=np.linalg.norm(hit - origins, axis=1))
 
 
 def pixel_truth(scene: Scene, camera: CameraConfig, projector: Projector,
@@ -134,10 +158,10 @@ def pixel_truth(scene: Scene, camera: CameraConfig, projector: Projector,
     centre, R = scene.rig.centre_mm, scene.rig.rotation
     lit = np.zeros(H * W, dtype=bool)
     lit[hits] = _unoccluded(mesh, centre, loc[hits])
-    local = (loc[lit] - centre) @ R  # projector frame
-    forward = local[:, 2] > 0
-    fibre, rho = projector.nearest_beam(local[:, :2] / np.where(forward, local[:, 2], 1.0)[:, None])
-    powered = (fibre >= 0) & forward & (rho < 1.0)
+    # the beam of each lit point; its shadow ray is cast from the projector centre (the beam origins lie
+    # within grin_pupil_aberration_mm x tan^2(theta) <~ 0.3 mm of it along the axis)
+    fibre, rho = projector.beam_of_points((loc[lit] - centre) @ R)  # projector frame
+    powered = (fibre >= 0) & (rho < 1.0)
     powered[powered] &= projector.fibre_power_w[fibre[powered]] > 0
     label[np.flatnonzero(lit)[powered]] = fibre[powered]
     return PixelTruth(depth_mm=depth.reshape(H, W).astype(np.float32),

@@ -20,6 +20,7 @@ def test_suite_settings_reach_the_frame_records(tmp_path, variant):
     (tmp_path / "suite.toml").write_text(
         'name = "settings"\ncameras = ["ms8"]\nsensor = "none"\nspp = 1\nwidth_px = 96\nheight_px = 72\n'
         'methods = ["fast"]\nmanual = false\nprobe = "probe.toml"\n'
+        'probe_set = { grin_pupil_aberration_mm = 2.5, transmission_spread = 0.1 }\n'
         'capture = { mode = "snapshot" }\nrender = { max_depth = 2, defensive_wavelengths = 2 }\n'
         f'[[scene]]\nfile = "{REPO / "scenes" / "plane.toml"}"\n'
         '[[scene.pose]]\nname = "yaw10"\nrotate_deg = [0.0, 10.0, 0.0]\n')
@@ -30,6 +31,8 @@ def test_suite_settings_reach_the_frame_records(tmp_path, variant):
     assert record["capture"]["mode"] == "snapshot"  # ms8 would be a filter wheel ("sequential") by default
     assert record["render"]["max_depth"] == 2 and record["render"]["defensive_wavelengths"] == 2
     assert record["render"]["spp"] == 1 and record["projector"]["permutation_seed"] == 11
+    # probe_set overrides the probe file's fields, the others kept
+    assert record["projector"]["grin_pupil_aberration_mm"] == 2.5 and record["projector"]["transmission_spread"] == 0.1
     assert record["scene"]["pose"] == {"rotate_deg": [0.0, 10.0, 0.0], "translate_mm": [0.0, 0.0, 0.0]}
     assert json.loads((frame_dir / "frame.json").read_text())["record"] == record
     # the record is the whole specification: rendering it again gives the cached frame, pose included
@@ -75,3 +78,16 @@ def test_the_papers_decoder_runs_in_a_suite_and_its_report(tmp_path, variant):
     (tmp_path / "bad.toml").write_text(text.replace('"paper", "fast"', '"papers"'))
     with pytest.raises(ConfigError, match=r"methods: expected one of ncut, fast, ncut_components, paper, got 'papers'"):
         load_suite(tmp_path / "bad.toml")
+
+
+@pytest.mark.parametrize("line, match", [
+    ("probe_set = { grin_pupil = 1.0 }", r"probe_set\.grin_pupil: unknown field"),
+    ("probe_set = { grin_pupil_aberration_mm = 99.0 }", r"probe_set: projector\.grin_pupil_aberration_mm: expected"),
+    ("probe_set = 3", r"probe_set: expected a table of probe fields, got 3")])
+def test_a_bad_probe_set_names_the_field(tmp_path, line, match):
+    from slio.validate import ConfigError
+
+    (tmp_path / "suite.toml").write_text(
+        f'name = "bad"\ncameras = ["ms8"]\nsensor = "none"\n{line}\n[[scene]]\nfile = "{REPO / "scenes" / "plane.toml"}"\n')
+    with pytest.raises(ConfigError, match=match):
+        load_suite(tmp_path / "suite.toml")
