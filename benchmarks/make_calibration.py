@@ -124,7 +124,12 @@ def main() -> int:
     parser.add_argument("--spp", type=int, default=8)
     parser.add_argument("--out", type=Path, default=CALIBRATIONS / "heart_realistic_ms8.json")
     args = parser.parse_args()
+    from slsim.projector import load_probe
+
+    # the set depends on what the named probe and camera files say, not only on their names
     key = hashlib.sha256(json.dumps({**RENDER, "spp": args.spp, "board": BOARD.read_text(),
+                                     "probe_config": load_probe(RENDER["probe"]).to_dict(),
+                                     "camera_file": (REPO / "cameras" / f"{RENDER['sensor']}.toml").read_text(),
                                      "slsim": metadata.version("slsim")}, sort_keys=True).encode()).hexdigest()[:16]
     work = args.work or Path.home() / ".cache" / "slbench" / "calibration" / f"heart_realistic_ms8-{key}"
     poses = render_set(work, args.spp)
