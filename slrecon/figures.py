@@ -17,7 +17,7 @@ import numpy as np
 from slrecon.decode import DecodeResult
 from slrecon.reference import ReferencePattern
 
-__all__ = ["plot_decode"]
+__all__ = ["plot_decode", "inner_boundaries", "wavelength_rgb", "Panel"]
 
 CANVAS_PX = (1650, 770)          # (width, height) of decode.png
 _TITLE_PX = 62                   # height of the title band
@@ -27,7 +27,7 @@ _WHITE, _RED = (255, 255, 255), (230, 40, 40)          # RGB
 _CORRECT, _WRONG = (0, 255, 0), (255, 165, 0)          # connector colours: lime, orange
 
 
-def _wavelength_rgb(wl_nm) -> np.ndarray:
+def wavelength_rgb(wl_nm) -> np.ndarray:
     """(N,) nm -> (N, 3) display colours in [0, 1] (Turbo over 400-780 nm; NaN: the middle colour)."""
     x = np.clip((np.asarray(wl_nm, dtype=np.float64) - 400.0) / 380.0, 0.05, 0.95)
     index = np.round(255 * np.nan_to_num(x, nan=0.5)).astype(np.uint8)
@@ -47,12 +47,12 @@ def _false_colour(display: np.ndarray, reference: ReferencePattern) -> np.ndarra
     else:
         peak = np.linspace(450, 700, C)
     H, W = display.shape[:2]
-    rgb = (np.clip(display, 0, None).reshape(-1, C) @ _wavelength_rgb(peak).astype(np.float32)).reshape(H, W, 3)
+    rgb = (np.clip(display, 0, None).reshape(-1, C) @ wavelength_rgb(peak).astype(np.float32)).reshape(H, W, 3)
     top = np.percentile(rgb.max(axis=2), 99.9)
     return np.clip(rgb / max(top, 1e-30), 0, 1) ** 0.6
 
 
-def _inner_boundaries(labels: np.ndarray) -> np.ndarray:
+def inner_boundaries(labels: np.ndarray) -> np.ndarray:
     """(H, W) bool: segment pixels (label > 0) with a 4-neighbour of another label (skimage's
     ``find_boundaries(mode="inner")``)."""
     edge = np.zeros(labels.shape, dtype=bool)
@@ -65,7 +65,7 @@ def _inner_boundaries(labels: np.ndarray) -> np.ndarray:
     return edge & (labels > 0)
 
 
-class _Panel:
+class Panel:
     """Data coordinates (pixels of the SL image or of the reference pattern) -> canvas pixels: the
     box ``lo``..``hi`` fitted into the panel rectangle with equal scales on both axes, centred."""
 
@@ -117,7 +117,7 @@ def _neighbour_pairs(neighbours) -> tuple[np.ndarray, np.ndarray]:
     return (np.array([p[0] for p in pairs], dtype=np.int64), np.array([p[1] for p in pairs], dtype=np.int64))
 
 
-def _draw_image(canvas: np.ndarray, panel: _Panel, disp: np.ndarray, labels: np.ndarray, window,
+def _draw_image(canvas: np.ndarray, panel: Panel, disp: np.ndarray, labels: np.ndarray, window,
                 reference: ReferencePattern) -> None:
     """The SL image's window (rows r0:r1, columns c0:c1) in false colour, segment edges white,
     resampled into the panel (area-averaged; an edge pixel stays visible when the window shrinks)."""
@@ -125,7 +125,7 @@ def _draw_image(canvas: np.ndarray, panel: _Panel, disp: np.ndarray, labels: np.
     if r1 <= r0 or c1 <= c0:
         return
     rgb = _false_colour(np.asarray(disp[r0:r1, c0:c1], dtype=np.float32), reference)
-    edge = _inner_boundaries(labels[r0:r1, c0:c1])
+    edge = inner_boundaries(labels[r0:r1, c0:c1])
     # the window's outer corners (pixel edges at -0.5) on the canvas, clipped to the panel rectangle
     x, y, w, h = panel.rect
     (u0, v0), (u1, v1) = panel.to_canvas(np.array([[c0 - 0.5, r0 - 0.5], [c1 - 0.5, r1 - 0.5]]))
@@ -166,7 +166,7 @@ def plot_decode(res: DecodeResult, path, *, image: np.ndarray | None = None) -> 
     else:
         lo, hi = np.array([-0.5, -0.5]), np.array([W - 0.5, H - 0.5])
         r0, r1, c0, c1 = 0, H, 0, W
-    image_panel = _Panel(left_rect, lo, hi)
+    image_panel = Panel(left_rect, lo, hi)
     if disp is not None:
         _draw_image(canvas, image_panel, disp, res.labels, (r0, r1, c0, c1), ref)
     spot_xy = image_panel.to_canvas(uv) if len(uv) else np.zeros((0, 2))
@@ -181,14 +181,14 @@ def plot_decode(res: DecodeResult, path, *, image: np.ndarray | None = None) -> 
     ruv = ref.uv_px
     okr = np.all(np.isfinite(ruv), axis=1)
     if okr.any():
-        ref_panel = _Panel(right_rect, ruv[okr].min(axis=0) - 20, ruv[okr].max(axis=0) + 20)
+        ref_panel = Panel(right_rect, ruv[okr].min(axis=0) - 20, ruv[okr].max(axis=0) + 20)
     else:
-        ref_panel = _Panel(right_rect, np.zeros(2), np.ones(2))
+        ref_panel = Panel(right_rect, np.zeros(2), np.ones(2))
     ref_xy = np.where(okr[:, None], ref_panel.to_canvas(np.nan_to_num(ruv)), np.nan)
     i, j = _neighbour_pairs(ident.reference_neighbours)
     both = okr[i] & okr[j] if len(i) else np.zeros(0, dtype=bool)
     _blend(canvas, lambda layer: _draw_edges(layer, ref_xy[i[both]], ref_xy[j[both]], _RED), 0.8)
-    colours = np.round(255 * _wavelength_rgb(ref.wavelength_nm)).astype(int)
+    colours = np.round(255 * wavelength_rgb(ref.wavelength_nm)).astype(int)
     for f in np.flatnonzero(okr):
         centre = tuple(int(v) for v in _fixed(ref_xy[f]))
         cv2.circle(canvas, centre, 4 * 16, tuple(int(c) for c in colours[f]), -1, cv2.LINE_AA, shift=4)
