@@ -204,8 +204,9 @@ def main() -> int:
     cameras = list(table["cameras"])
     costs = {effect: {key: {m: runs["realistic"][key][m] - runs[f"without {effect}"][key][m] for m in METRICS
                             if m in runs["realistic"][key]} for key in runs["realistic"]} for effect in effects}
-    text = markdown(runs, decoders, cameras, paper) + "\n\nCost of each effect (the realistic run minus the run without it; " \
-        "identification Sen in points, mean surface error in mm):\n\n" + cost_markdown(costs, cameras, decoders)
+    text = (markdown(runs, decoders, cameras, paper) + "\n\nCost of each effect (the realistic run minus the run "
+            "without it; identification Sen in points, mean surface error in mm):\n\n"
+            + cost_markdown(costs, cameras, decoders))
     if "calibration" in table:
         text += "\n\n" + CALIBRATION_NOTE
     print(text)

@@ -8,7 +8,7 @@ A suite file::
     sensor_set = { read_noise_e = 24.0 }     # optional slsim.sensor.SensorConfig fields overriding the sensor's
     exposure_ms = 10.0                  # optional; default auto-exposure
     probe = "paper"                     # optional: a probe in probes/ or a probe TOML file (default the paper's)
-    probe_set = { grin_pupil_aberration_mm = 0.0 }   # optional slsim.projector.ProjectorConfig fields overriding the probe's
+    probe_set = { transmission_spread = 0.0 }   # optional slsim.projector.ProjectorConfig fields overriding the probe's
     capture = { mode = "sequential" }   # optional slsim.settings.CaptureSettings fields (default: auto)
     render = { max_depth = 4 }          # optional slsim.settings.RenderSettings fields but spp and seed
     spp = 4

@@ -2,8 +2,8 @@
 
 Per fibre: where its beam axis hits the scene (from the beam's origin: the projector centre, or
 with the GRIN lens's pupil aberration a point on the axis of its own), where that point projects in
-the image and whether the camera sees it. Per pixel (through the pixel centre): depth, normal and the fibre whose beam
-lights it directly. Plus the true calibration of camera and projector. Ray casting is trimesh
+the image and whether the camera sees it. Per pixel (through the pixel centre): depth, normal and
+the fibre whose beam lights it directly. Plus the true calibration of camera and projector. Ray casting is trimesh
 (Embree through embreex when installed); hit points of beam axes are refined in float64.
 """
 from __future__ import annotations
