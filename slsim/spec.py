@@ -46,6 +46,8 @@ RECORD_VERSIONS = (1, 2)  # what FrameSpec.from_dict reads
 MEMORY_BASE_BYTES = 0.25e9
 MEMORY_BYTES_PER_PIXEL = 300.0
 MEMORY_BYTES_PER_PIXEL_CHANNEL = 40.0
+#: and with the endoscope's optics (slsim.optics) a second float32 copy of the bands (and of the white image)
+MEMORY_OPTICS_BYTES_PER_PIXEL_CHANNEL = 8.0
 #: the record's keys that hold the specification, in their order in frame.json
 SPEC_KEYS = ("scene", "camera", "filter_set", "projector", "render", "capture", "sensor", "exposure_s", "white_image",
              "optics")
@@ -133,7 +135,9 @@ class FrameSpec:
         """Estimated peak memory of rendering this frame, bytes (MEMORY_* above)."""
         channels = len(filter_set_from_record(self.filter_set).names)
         pixels = self.camera.width_px * self.camera.height_px
-        return MEMORY_BASE_BYTES + pixels * (MEMORY_BYTES_PER_PIXEL + channels * MEMORY_BYTES_PER_PIXEL_CHANNEL)
+        per_channel = MEMORY_BYTES_PER_PIXEL_CHANNEL + (0.0 if self.optics.is_ideal else
+                                                        MEMORY_OPTICS_BYTES_PER_PIXEL_CHANNEL)
+        return MEMORY_BASE_BYTES + pixels * (MEMORY_BYTES_PER_PIXEL + channels * per_channel)
 
     def check_memory(self) -> None:
         """ConfigError before anything is allocated when the frame would not fit this machine's memory."""

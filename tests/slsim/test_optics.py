@@ -241,3 +241,22 @@ def test_the_ideal_optics_leave_a_frame_bit_for_bit_and_out_of_its_record():
     on = replace(plain, optics=load_camera_optics("icx204_rigid_endoscope"))
     assert on.to_dict()["optics"]["name"] == "rigid_endoscope"
     assert FrameSpec.from_dict(on.to_dict()).optics == on.optics       # named in the record, read back
+
+
+def test_the_memory_check_counts_the_optics_copy_and_refuses_a_frame_too_big(monkeypatch):
+    """FrameSpec.memory_bytes: the optics stage adds MEMORY_OPTICS_BYTES_PER_PIXEL_CHANNEL per pixel and
+    channel (its float32 output); check_memory refuses a frame above 80 % of the machine's memory
+    (a machine of 0.9 GB, monkeypatched: 0.72 GB allowed) before anything is allocated, naming the size."""
+    from slsim import spec as spec_module
+    from slsim.spec import frame_spec
+
+    scene = str(Path(__file__).resolve().parents[2] / "scenes" / "plane.toml")
+    plain = frame_spec(scene, camera="ms8", sensor="icx204_endoscope")
+    through = frame_spec(scene, camera="ms8", sensor="icx204_rigid_endoscope")
+    pixels = 1024 * 768
+    assert through.memory_bytes() - plain.memory_bytes() == pytest.approx(
+        pixels * 8 * spec_module.MEMORY_OPTICS_BYTES_PER_PIXEL_CHANNEL, rel=1e-12)
+    page = 4096
+    monkeypatch.setattr(spec_module.os, "sysconf", lambda name: page if name == "SC_PAGE_SIZE" else 0.9e9 / page)
+    with pytest.raises(ConfigError, match=r"camera: 1024 x 768 px: this frame needs ~0\.788 GB of memory"):
+        through.check_memory()
