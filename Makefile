@@ -44,6 +44,15 @@ bench: $(STAMP)
 	$(PY) benchmarks/decode_tissue.py
 	$(VENV)/bin/slbench ablate benchmarks/ablations/heart.toml --out benchmarks/results/ablation_heart.json \
 		--report benchmarks/results/ablation_heart.md --force
+	# the realistic profile (issue 18): its calibration, error budgets, assumption sweep, the paper's findings
+	$(PY) benchmarks/make_calibration.py
+	$(PY) benchmarks/error_budget.py
+	$(PY) benchmarks/error_budget.py --suite benchmarks/suites/bowel_realistic.toml
+	$(PY) benchmarks/assumption_sweep.py
+	$(PY) benchmarks/paper_findings.py
+	$(VENV)/bin/slbench ablate benchmarks/ablations/heart_realistic.toml \
+		--out benchmarks/results/ablation_heart_realistic.json \
+		--report benchmarks/results/ablation_heart_realistic.md --force
 
 clean:
 	rm -rf $(VENV) out
