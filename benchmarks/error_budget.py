@@ -20,7 +20,9 @@ Effects (``EFFECTS``: name -> the suite fields that turn it off):
   estimated calibration    no ``calibration`` field: each frame's true calibration instead of
                            benchmarks/calibrations/heart_realistic_ms8.json (benchmarks/make_calibration.py:
                            the realistic profile's rendered board set, ``slrecon calibrate`` on decoded spots),
-                           used to decode (epipolar identification) and reconstruct both cameras' frames
+                           used to decode (epipolar identification) and reconstruct both cameras' frames. A run
+                           that keeps it but turns off a device effect (optics, fibres, aberration) is
+                           calibrated again through its own camera and probe (``own_calibration``)
 
     .venv/bin/python benchmarks/error_budget.py [--cache DIR] [--suite benchmarks/suites/heart_realistic.toml]
 
@@ -33,9 +35,12 @@ from __future__ import annotations
 
 import argparse
 import copy
+import hashlib
 import json
 import platform
+import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from slbench.cli import DEFAULT_CACHE
@@ -65,14 +70,15 @@ PAPER = {"automatic": {"sen_i": 0.6874, "pre_i": 0.9670, "surface_mean_mm": 0.88
          "manual": {"sen_i": 1.0, "pre_i": 1.0, "surface_mean_mm": 0.64}}
 #: how to read the other effects' costs when the realistic run has an estimated calibration
 CALIBRATION_NOTE = (
-    "The runs without one of the other effects keep the realistic profile's estimated calibration, which was "
-    "estimated through the endoscope optics and with the realistic probe (benchmarks/make_calibration.py); it is "
-    "not estimated again for each run. So \"without endoscope optics\" decodes the plain CCD's frames with a "
-    "calibration that fits the endoscope's (its distortion and principal point), \"without fibre "
-    "imperfections\" lights the damaged fibres, which the calibration has no ray for (they cannot be "
-    "identified), and \"without probe pupil aberration\" moves the rays the calibration fitted: those costs "
-    "are partly the mismatch's.")
+    "Each run that keeps the estimated calibration but changes the device (the camera's optics, the probe) is "
+    "decoded and reconstructed with a calibration estimated again through that run's own camera and probe "
+    "(benchmarks/make_calibration.py's board set and `slrecon calibrate`, as for the realistic run), so an "
+    "effect's cost is not a calibration that no longer fits its frames. The runs that change only the scene's "
+    "light (oblique incidence, the white light) keep the realistic calibration: the board set does not depend "
+    "on them.")
 METRICS = ("sen_d", "pre_d", "sen_i", "pre_i", "surface_mean_mm")
+#: the suite fields that change the device a calibration is estimated through (camera optics, probe)
+DEVICE_FIELDS = ("sensor", "probe", "probe_set")
 
 
 def variant(table: dict, off: list[str]) -> dict:
@@ -103,6 +109,29 @@ def means(results: dict) -> dict:
     for key, group in results["aggregate"].items():
         _, camera, decoder = key.split("/")
         out[f"{camera}/{decoder}"] = {m: group[m]["mean"] for m in METRICS if m in group}
+    return out
+
+
+def own_calibration(run_table: dict, suite_path: Path, work: Path) -> Path:
+    """A calibration estimated through this run's camera and probe (make_calibration.estimate), kept in
+    ``work`` by a digest of them: the run's probe (with its ``probe_set``) is written there as a probe file."""
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    import make_calibration
+    from slsim.projector import load_probe
+
+    probe = str(run_table.get("probe", "paper"))
+    if probe.endswith(".toml") and not Path(probe).is_absolute():
+        probe = str(suite_path.parent / probe)
+    config = replace(load_probe(probe), **run_table.get("probe_set", {}))
+    probe_text = "[probe]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in config.to_dict().items())
+    sensor = str(run_table.get("sensor", "icx204_endoscope"))
+    key = hashlib.sha256(f"{sensor}\n{probe_text}".encode()).hexdigest()[:16]
+    work.mkdir(parents=True, exist_ok=True)
+    probe_file, out = work / f"probe-{key}.toml", work / f"calibration-{key}.json"
+    if not probe_file.is_file():
+        write_file_atomic(probe_file, probe_text)
+    if not out.is_file():
+        make_calibration.estimate(out, sensor=sensor, probe=str(probe_file))
     return out
 
 
@@ -195,9 +224,14 @@ def main() -> int:
     runs, raw = {}, {}
     for name, off in plan.items():
         t0 = time.perf_counter()
-        suite = suite_from_table(variant(table, off), suite_path)
+        run_table = variant(table, off)
+        if "calibration" in run_table and any(run_table.get(f) != table.get(f) for f in DEVICE_FIELDS):
+            run_table["calibration"] = str(own_calibration(run_table, suite_path, args.cache.parent / "budget"))
+            print(f"{name}: calibrated through its own device: {run_table['calibration']}", flush=True)
+        suite = suite_from_table(run_table, suite_path)
         result = run_suite(suite, args.cache, progress=lambda message: print(f"  {name}: {message}", flush=True))
         runs[name], raw[name] = means(result), {"off": off, "timings_s": result["timings_s"],
+                                                 "calibration": run_table.get("calibration"),
                                                  "frames": [f["frame"] for f in result["frames"]]}
         print(f"{name}: {time.perf_counter() - t0:.0f} s", flush=True)
     decoders = ["manual"] + [m for m in table["methods"]]

@@ -40,16 +40,38 @@ RENDER = {"camera": "ms8", "sensor": "icx204_rigid_endoscope", "probe": "realist
 CALIBRATE = ["--zero-tangent", "--board", "9x6", "--hollow-fraction", "0.5"]
 
 
-def render_set(work: Path, spp: int) -> list[Path]:
+def set_directory(spp: int, *, sensor: str = RENDER["sensor"], probe: str = RENDER["probe"]) -> Path:
+    """Where the board set of these settings is kept: ~/.cache/slbench/calibration/<digest>, the digest of
+    what the named probe and camera files say (not only their names), the board and the slsim version."""
+    from slsim.camera import CAMERAS_DIR
+    from slsim.projector import load_probe
+
+    camera_file = Path(sensor) if sensor.endswith(".toml") else CAMERAS_DIR / f"{sensor}.toml"
+    key = hashlib.sha256(json.dumps({**RENDER, "sensor": sensor, "probe": probe, "spp": spp, "board": BOARD.read_text(),
+                                     "probe_config": load_probe(probe).to_dict(), "camera_file": camera_file.read_text(),
+                                     "slsim": metadata.version("slsim")}, sort_keys=True).encode()).hexdigest()[:16]
+    return Path.home() / ".cache" / "slbench" / "calibration" / f"heart_realistic_ms8-{key}"
+
+
+def render_set(work: Path, spp: int, *, sensor: str = RENDER["sensor"], probe: str = RENDER["probe"]) -> list[Path]:
     """The rendered board poses (``slsim calibration-set``; poses on disk are kept)."""
     from slsim.cli import main as slsim_main
 
-    argv = ["calibration-set", "--out", str(work), "--camera", RENDER["camera"], "--sensor", RENDER["sensor"],
-            "--probe", RENDER["probe"], "--poses", str(RENDER["poses"]), "--field-poses", str(RENDER["field_poses"]),
+    argv = ["calibration-set", "--out", str(work), "--camera", RENDER["camera"], "--sensor", sensor,
+            "--probe", probe, "--poses", str(RENDER["poses"]), "--field-poses", str(RENDER["field_poses"]),
             "--spp", str(spp), "--scene", str(BOARD)]
     if slsim_main(argv) != 0:
         raise SystemExit(f"slsim {' '.join(argv)} failed")
     return sorted(work.glob("pose*"), key=lambda p: int(p.name[4:]))
+
+
+def estimate(out: Path, *, sensor: str = RENDER["sensor"], probe: str = RENDER["probe"], spp: int = 8) -> list[Path]:
+    """The calibration a user would estimate through this camera (``sensor``: a camera name or file) and
+    probe (a name or file): the board set rendered (or kept from an earlier run) and ``slrecon calibrate``
+    on its decoded spots with the nominal board, written to ``out``. Returns the pose directories."""
+    poses = render_set(set_directory(spp, sensor=sensor, probe=probe), spp, sensor=sensor, probe=probe)
+    calibrate(poses, out, "--square-mm", str(NOMINAL_SQUARE_MM))
+    return poses
 
 
 def calibrate(poses: list[Path], out: Path, *extra: str) -> None:
@@ -124,14 +146,7 @@ def main() -> int:
     parser.add_argument("--spp", type=int, default=8)
     parser.add_argument("--out", type=Path, default=CALIBRATIONS / "heart_realistic_ms8.json")
     args = parser.parse_args()
-    from slsim.projector import load_probe
-
-    # the set depends on what the named probe and camera files say, not only on their names
-    key = hashlib.sha256(json.dumps({**RENDER, "spp": args.spp, "board": BOARD.read_text(),
-                                     "probe_config": load_probe(RENDER["probe"]).to_dict(),
-                                     "camera_file": (REPO / "cameras" / f"{RENDER['sensor']}.toml").read_text(),
-                                     "slsim": metadata.version("slsim")}, sort_keys=True).encode()).hexdigest()[:16]
-    work = args.work or Path.home() / ".cache" / "slbench" / "calibration" / f"heart_realistic_ms8-{key}"
+    work = args.work or set_directory(args.spp)
     poses = render_set(work, args.spp)
     truth = truth_calibration(poses[0])
     runs = {}
