@@ -39,9 +39,10 @@ import numpy as np
 
 from slio.atomic import write_dir_atomic
 from slio.errors import InputError
+from slio.npz import write_npz
 from slio.validate import read_json
 
-__all__ = ["Frame", "FrameDirectory", "FrameFormatError", "save_frame", "load_frame", "is_frame_dir", "write_npz",
+__all__ = ["Frame", "FrameDirectory", "FrameFormatError", "save_frame", "load_frame", "is_frame_dir",
            "FRAME_FORMAT",
            "FRAME_VERSION", "RADIANCE_UNITS", "ELECTRON_UNITS", "REQUIRED_ARRAYS", "OPTIONAL_ARRAYS"]
 
@@ -110,16 +111,9 @@ def _write_csv(path: Path, table: dict[str, np.ndarray]) -> None:
 
 #: zlib level of arrays.npz. Measured on an 8-band heart phantom frame with the sensor (1024 x 768, 14
 #: arrays, 75 MB raw): level 1 writes it in 0.7 s to 15.2 MB, numpy's savez_compressed (level 6)
-#: in 4.6 s to 14.4 MB (benchmarks/frame_cost.py): 6.5x the time for 5 % less disk.
+#: in 4.6 s to 14.4 MB (benchmarks/frame_cost.py): 6.5x the time for 5 % less disk. The members are
+#: deflated on every core (slio.npz): 0.28 s on 2 cores where zipfile took 0.51 s, the same arrays.
 NPZ_DEFLATE_LEVEL = 1
-
-
-def write_npz(path: Path, arrays: dict[str, np.ndarray], *, level: int = NPZ_DEFLATE_LEVEL) -> None:
-    """An .npz archive (what ``np.load`` reads) of ``arrays``, deflated at zlib ``level``."""
-    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=level) as archive:
-        for name, array in arrays.items():
-            with archive.open(f"{name}.npy", "w", force_zip64=True) as member:
-                np.lib.format.write_array(member, np.asanyarray(array), allow_pickle=False)
 
 
 def save_frame(frame: Frame, out_dir: str | Path, *, overwrite: bool = False,
@@ -129,7 +123,7 @@ def save_frame(frame: Frame, out_dir: str | Path, *, overwrite: bool = False,
     ``extra_files``: name -> writer(path) for additional files (previews, meshes).
     """
     def write(tmp: Path) -> None:
-        write_npz(tmp / "arrays.npz", frame.arrays())
+        write_npz(tmp / "arrays.npz", frame.arrays(), level=NPZ_DEFLATE_LEVEL)
         (tmp / "frame.json").write_text(json.dumps(frame.metadata(), indent=1))
         _write_csv(tmp / "spots.csv", frame.spots)
         for name, writer in (extra_files or {}).items():
