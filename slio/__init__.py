@@ -13,4 +13,5 @@ that slrecon can read real captures and slsim frames alike and import nothing fr
 ``filters``      ``FilterSet``: camera channel responses (rgb, ms8, ``equal:N``, TOML band lists, CSV curves)
 ``calibration``  ``CalibrationData``: camera intrinsics and the probe's rays (frames and calibration files)
 ``frame``        ``Frame``: the labelled frame directory (frame.json + arrays.npz), written and read
+``npz``          ``write_npz``: .npz archives with the members deflated on every core (a frame's arrays.npz)
 """
