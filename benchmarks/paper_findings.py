@@ -125,34 +125,28 @@ def verdicts(m: dict) -> list[tuple[str, str]]:
     def pair(scene, metric, method):
         return scene["rgb"]["methods"][method][metric], scene["ms8"]["methods"][method][metric]
 
+    def compared(scene) -> str:
+        """Each method's identification Sen and Pre, RGB vs 8-band."""
+        return "; ".join(f"`{method}`: Sen RGB {100 * pair(scene, 'sen_i', method)[0]:.1f} vs 8-band "
+                         f"{100 * pair(scene, 'sen_i', method)[1]:.1f} %, Pre {100 * pair(scene, 'pre_i', method)[0]:.1f}"
+                         f" vs {100 * pair(scene, 'pre_i', method)[1]:.1f} %" for method in METHODS)
+
     lines = []
-    rows = []
-    for method in METHODS:
-        rgb_s, ms8_s = pair(heart, "sen_i", method)
-        rgb_p, ms8_p = pair(heart, "pre_i", method)
-        rows.append(f"`{method}`: Sen RGB {100 * rgb_s:.1f} vs 8-band {100 * ms8_s:.1f} %, "
-                    f"Pre {100 * rgb_p:.1f} vs {100 * ms8_p:.1f} %")
     rgb_red = heart["rgb"]["methods"]["fast"]["detected_fraction"]["680-750 nm"]
     ms8_red = heart["ms8"]["methods"]["fast"]["detected_fraction"]["680-750 nm"]
     red_at_680 = _red_response_at(680.0)
     holds_sen = all(pair(heart, "sen_i", mth)[0] > pair(heart, "sen_i", mth)[1] for mth in METHODS)
     holds_pre = all(pair(heart, "pre_i", mth)[1] > pair(heart, "pre_i", mth)[0] for mth in METHODS)
     lines.append(("phantom: RGB the higher identification sensitivity, 8-band the higher precision",
-                  "; ".join(rows) + f". Sensitivity: {'holds' if holds_sen else 'does not hold'} "
+                  compared(heart) + f". Sensitivity: {'holds' if holds_sen else 'does not hold'} "
                   f"(the RGB camera detects {100 * rgb_red:.0f} % of the visible 680-750 nm spots, the "
                   f"8-band {100 * ms8_red:.0f} %: only the RGB red channel responds there, and the stand-in "
                   f"curve, a DSLR's behind its IR-cut filter, is {100 * red_at_680:.0f} % of its peak at 680 nm). "
                   f"Precision: {'holds' if holds_pre else _precision_verdict(heart)}."))
-    rows = []
-    for method in METHODS:
-        rgb_s, ms8_s = pair(bowel, "sen_i", method)
-        rgb_p, ms8_p = pair(bowel, "pre_i", method)
-        rows.append(f"`{method}`: Sen RGB {100 * rgb_s:.1f} vs 8-band {100 * ms8_s:.1f} %, "
-                    f"Pre {100 * rgb_p:.1f} vs {100 * ms8_p:.1f} %")
     sen_holds = all(pair(bowel, "sen_i", mth)[1] > pair(bowel, "sen_i", mth)[0] for mth in METHODS)
     pre_holds = all(pair(bowel, "pre_i", mth)[1] > pair(bowel, "pre_i", mth)[0] for mth in METHODS)
     pre_gap = max(abs(pair(bowel, "pre_i", mth)[1] - pair(bowel, "pre_i", mth)[0]) for mth in METHODS)
-    lines.append(("in vivo: 8-band better on both", "; ".join(rows) + f". Sensitivity: "
+    lines.append(("in vivo: 8-band better on both", compared(bowel) + f". Sensitivity: "
                   f"{'holds' if sen_holds else 'does not hold'}; precision: "
                   f"{'holds' if pre_holds else 'does not hold'} (the cameras' precisions differ by at most "
                   f"{100 * pre_gap:.1f} points)."))
