@@ -127,9 +127,12 @@ def verdicts(m: dict) -> list[tuple[str, str]]:
 
     def compared(scene) -> str:
         """Each method's identification Sen and Pre, RGB vs 8-band."""
-        return "; ".join(f"`{method}`: Sen RGB {100 * pair(scene, 'sen_i', method)[0]:.1f} vs 8-band "
-                         f"{100 * pair(scene, 'sen_i', method)[1]:.1f} %, Pre {100 * pair(scene, 'pre_i', method)[0]:.1f}"
-                         f" vs {100 * pair(scene, 'pre_i', method)[1]:.1f} %" for method in METHODS)
+        parts = []
+        for method in METHODS:
+            (rgb_s, ms8_s), (rgb_p, ms8_p) = pair(scene, "sen_i", method), pair(scene, "pre_i", method)
+            parts.append(f"`{method}`: Sen RGB {100 * rgb_s:.1f} vs 8-band {100 * ms8_s:.1f} %, "
+                         f"Pre {100 * rgb_p:.1f} vs {100 * ms8_p:.1f} %")
+        return "; ".join(parts)
 
     lines = []
     rgb_red = heart["rgb"]["methods"]["fast"]["detected_fraction"]["680-750 nm"]
