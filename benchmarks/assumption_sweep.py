@@ -90,22 +90,18 @@ def _replaced(text: str, key: str, value: float, source: Path) -> str:
     return new
 
 
-def _named_file(kind: str, spec: str, suite_path: Path) -> Path:
-    """The camera (``kind`` "cameras") or probe ("probes") file a suite names (a name or a TOML path)."""
-    if spec.endswith(".toml"):
-        path = Path(spec)
-        return path if path.is_absolute() else suite_path.parent / path
-    return REPO / kind / f"{spec}.toml"
-
-
 def varied(table: dict, suite_path: Path, assumption: Assumption, value: float, work: Path) -> dict:
     """The suite table with ``assumption`` set to ``value`` and the true calibration (no ``calibration``);
     a varied camera or probe file is written to ``work``."""
+    from slsim.camera import camera_file
+    from slsim.projector import probe_file
+
     table = copy.deepcopy(table)
     table.pop("calibration", None)
     if assumption.where in ("optics", "probe"):
-        field, kind = ("sensor", "cameras") if assumption.where == "optics" else ("probe", "probes")
-        source = _named_file(kind, table[field], suite_path)
+        suite = suite_from_table(table, suite_path)  # the camera and probe files, resolved as the suite does
+        field = "sensor" if assumption.where == "optics" else "probe"
+        source = camera_file(suite.sensor) if field == "sensor" else probe_file(suite.probe or "paper")
         out = work / f"{source.stem}_{assumption.key}_{value!r}.toml"
         text = _replaced(source.read_text(), assumption.key, value, source)
         if not out.is_file() or out.read_text() != text:

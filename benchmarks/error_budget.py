@@ -40,7 +40,6 @@ import json
 import platform
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 from slbench.cli import DEFAULT_CACHE
@@ -112,19 +111,18 @@ def means(results: dict) -> dict:
     return out
 
 
-def own_calibration(run_table: dict, suite_path: Path, work: Path) -> Path:
-    """A calibration estimated through this run's camera and probe (make_calibration.estimate), kept in
-    ``work`` by a digest of them: the run's probe (with its ``probe_set``) is written there as a probe file."""
+def own_calibration(suite, work: Path) -> Path:
+    """A calibration estimated through the camera and probe of ``suite`` (a slbench Suite;
+    make_calibration.estimate), kept in ``work`` by a digest of them: the suite's probe (with its
+    ``probe_set``) is written there as a probe file."""
     sys.path.insert(0, str(REPO / "benchmarks"))
     import make_calibration
-    from slsim.projector import load_probe
+    from slsim.projector import ProjectorConfig, load_probe
 
-    probe = str(run_table.get("probe", "paper"))
-    if probe.endswith(".toml") and not Path(probe).is_absolute():
-        probe = str(suite_path.parent / probe)
-    config = replace(load_probe(probe), **run_table.get("probe_set", {}))
+    config = suite.probe_config()  # a ProjectorConfig with probe_set, else the probe's name or file
+    config = config if isinstance(config, ProjectorConfig) else load_probe(config or "paper")
     probe_text = "[probe]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in config.to_dict().items())
-    sensor = str(run_table.get("sensor", "icx204_endoscope"))
+    sensor = suite.sensor
     key = hashlib.sha256(f"{sensor}\n{probe_text}".encode()).hexdigest()[:16]
     work.mkdir(parents=True, exist_ok=True)
     probe_file, out = work / f"probe-{key}.toml", work / f"calibration-{key}.json"
@@ -226,7 +224,8 @@ def main() -> int:
         t0 = time.perf_counter()
         run_table = variant(table, off)
         if "calibration" in run_table and any(run_table.get(f) != table.get(f) for f in DEVICE_FIELDS):
-            run_table["calibration"] = str(own_calibration(run_table, suite_path, args.cache.parent / "budget"))
+            run_table["calibration"] = str(own_calibration(suite_from_table(run_table, suite_path),
+                                                           args.cache.parent / "budget"))
             print(f"{name}: calibrated through its own device: {run_table['calibration']}", flush=True)
         suite = suite_from_table(run_table, suite_path)
         result = run_suite(suite, args.cache, progress=lambda message: print(f"  {name}: {message}", flush=True))

@@ -43,12 +43,12 @@ CALIBRATE = ["--zero-tangent", "--board", "9x6", "--hollow-fraction", "0.5"]
 def set_directory(spp: int, *, sensor: str = RENDER["sensor"], probe: str = RENDER["probe"]) -> Path:
     """Where the board set of these settings is kept: ~/.cache/slbench/calibration/<digest>, the digest of
     what the named probe and camera files say (not only their names), the board and the slsim version."""
-    from slsim.camera import CAMERAS_DIR
+    from slsim.camera import camera_file
     from slsim.projector import load_probe
 
-    camera_file = Path(sensor) if sensor.endswith(".toml") else CAMERAS_DIR / f"{sensor}.toml"
     key = hashlib.sha256(json.dumps({**RENDER, "sensor": sensor, "probe": probe, "spp": spp, "board": BOARD.read_text(),
-                                     "probe_config": load_probe(probe).to_dict(), "camera_file": camera_file.read_text(),
+                                     "probe_config": load_probe(probe).to_dict(),
+                                     "camera_file": camera_file(sensor).read_text(),
                                      "slsim": metadata.version("slsim")}, sort_keys=True).encode()).hexdigest()[:16]
     return Path.home() / ".cache" / "slbench" / "calibration" / f"heart_realistic_ms8-{key}"
 

@@ -107,6 +107,16 @@ class ProjectorConfig:
         return d
 
 
+def probe_file(spec: str | Path) -> Path:
+    """A named probe ("paper" -> probes/paper.toml) or a path to a .toml file."""
+    spec = str(spec)
+    path = Path(spec) if spec.endswith(".toml") else PROBES_DIR / f"{spec}.toml"
+    if not path.is_file():
+        known = ", ".join(sorted(p.stem for p in PROBES_DIR.glob("*.toml")))
+        raise ConfigError(f"{path}: probe file not found (named probes: {known})")
+    return path
+
+
 def load_probe(spec: str | Path) -> ProjectorConfig:
     """A named probe ("paper" -> probes/paper.toml) or a probe TOML file -> its ProjectorConfig.
 
@@ -114,11 +124,7 @@ def load_probe(spec: str | Path) -> ProjectorConfig:
     ``damaged_fibres`` is a list of [fibre id, transmission] pairs and ``fibre_map_file`` (a measured
     distal map) is relative to the probe file. Errors name the file and the field.
     """
-    spec = str(spec)
-    path = Path(spec) if spec.endswith(".toml") else PROBES_DIR / f"{spec}.toml"
-    if not path.is_file():
-        known = ", ".join(sorted(p.stem for p in PROBES_DIR.glob("*.toml")))
-        raise ConfigError(f"{path}: probe file not found (named probes: {known})")
+    path = probe_file(spec)
     source = str(path)
     data = read_toml(path, what="probe file")
     check_keys(data, source=source, section="", required=("probe",), optional=("name", "description", "provenance"))
