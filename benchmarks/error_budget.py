@@ -11,8 +11,9 @@ have (the bowel suite has no estimated calibration: its rig differs from the boa
 
 Effects (``EFFECTS``: name -> the suite fields that turn it off):
   endoscope optics         sensor = "icx204_endoscope" (the same CCD without cameras/icx204_rigid_endoscope.toml's
-                           blur, lateral colour and field stop, slsim.optics; cos^4 vignetting is in both:
-                           the geometry's there, the optics' here)
+                           depth of field, blur, lateral colour and field stop, slsim.optics; cos^4 vignetting
+                           is in both: the geometry's there, the optics' here)
+  camera depth of field    optics_set.defocus = false (the endoscope's optics otherwise kept)
   oblique incidence        render.oblique_incidence = false (slsim.render.DiffusionTerm)
   fibre imperfections      probe_set: no transmission spread, no damaged fibres (probes/realistic.toml's)
   probe pupil aberration   probe_set: grin_pupil_aberration_mm = 0 (all beams from one centre again)
@@ -56,6 +57,7 @@ DEFAULT_SUITE = REPO / "benchmarks" / "suites" / "heart_realistic.toml"
 #: that turn it off
 EFFECTS = {
     "endoscope optics": {"sensor": "icx204_endoscope"},
+    "camera depth of field": {("optics_set", "defocus"): False},
     "oblique incidence": {("render", "oblique_incidence"): False},
     "fibre imperfections": {("probe_set", "transmission_spread"): 0.0, ("probe_set", "damaged_fibres"): []},
     "probe pupil aberration": {("probe_set", "grin_pupil_aberration_mm"): 0.0},
@@ -77,7 +79,7 @@ CALIBRATION_NOTE = (
     "on them.")
 METRICS = ("sen_d", "pre_d", "sen_i", "pre_i", "surface_mean_mm")
 #: the suite fields that change the device a calibration is estimated through (camera optics, probe)
-DEVICE_FIELDS = ("sensor", "probe", "probe_set")
+DEVICE_FIELDS = ("sensor", "optics_set", "probe", "probe_set")
 
 
 def variant(table: dict, off: list[str]) -> dict:
@@ -111,25 +113,38 @@ def means(results: dict) -> dict:
     return out
 
 
+def toml_tables(tables: dict[str, dict]) -> str:
+    """TOML text of flat tables (name -> {key: string, number, bool or list}); JSON's literals are TOML's."""
+    return "".join(f"[{name}]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in table.items()) + "\n"
+                   for name, table in tables.items())
+
+
 def own_calibration(suite, work: Path) -> Path:
     """A calibration estimated through the camera and probe of ``suite`` (a slbench Suite;
     make_calibration.estimate), kept in ``work`` by a digest of them: the suite's probe (with its
-    ``probe_set``) is written there as a probe file."""
+    ``probe_set``) is written there as a probe file, and its camera with the ``optics_set`` fields as a
+    camera file."""
     sys.path.insert(0, str(REPO / "benchmarks"))
     import make_calibration
+    from slsim.camera import camera_file
     from slsim.projector import ProjectorConfig, load_probe
 
     config = suite.probe_config()  # a ProjectorConfig with probe_set, else the probe's name or file
     config = config if isinstance(config, ProjectorConfig) else load_probe(config or "paper")
-    probe_text = "[probe]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in config.to_dict().items())
-    sensor = suite.sensor
-    key = hashlib.sha256(f"{sensor}\n{probe_text}".encode()).hexdigest()[:16]
+    probe_text = toml_tables({"probe": config.to_dict()})
+    camera = read_toml(camera_file(suite.sensor), what="camera file")
+    if suite.optics_set:
+        camera["optics"] = {**camera.get("optics", {}), **dict(suite.optics_set)}
+    camera_text = toml_tables(camera)
+    key = hashlib.sha256(f"{camera_text}\n{probe_text}".encode()).hexdigest()[:16]
     work.mkdir(parents=True, exist_ok=True)
     probe_file, out = work / f"probe-{key}.toml", work / f"calibration-{key}.json"
-    if not probe_file.is_file():
-        write_file_atomic(probe_file, probe_text)
+    sensor_file = work / f"camera-{key}.toml"
+    for path, text in ((probe_file, probe_text), (sensor_file, camera_text)):
+        if not path.is_file():
+            write_file_atomic(path, text)
     if not out.is_file():
-        make_calibration.estimate(out, sensor=sensor, probe=str(probe_file))
+        make_calibration.estimate(out, sensor=str(sensor_file), probe=str(probe_file))
     return out
 
 

@@ -85,7 +85,8 @@ def cache_name(scene: str, pose: str, camera: str, seed: int, spec) -> str:
 def frame_spec_of(suite: Suite, scene: SceneSpec, pose: Pose, camera: str, seed: int):
     """The slsim FrameSpec of one frame of the suite: the scene table after the pose's overrides, with
     the pose's rigid move as the scene's ``[pose]`` table, the camera, the sensor (with the suite's
-    ``sensor_set``), the probe (with ``probe_set``), capture, render settings (spp, the seed) and exposure."""
+    ``sensor_set``, its optics with ``optics_set``), the probe (with ``probe_set``), capture, render settings
+    (spp, the seed) and exposure."""
     from slsim.settings import CaptureSettings, RenderSettings
     from slsim.spec import frame_spec
 
@@ -98,7 +99,8 @@ def frame_spec_of(suite: Suite, scene: SceneSpec, pose: Pose, camera: str, seed:
                           sensor_overrides=dict(suite.sensor_set), width_px=suite.width_px, height_px=suite.height_px,
                           probe=suite.probe_config(), capture=CaptureSettings(**dict(suite.capture)),
                           render=RenderSettings(**{**dict(suite.render), "spp": suite.spp, "seed": seed}),
-                          exposure_s=None if suite.exposure_ms is None else suite.exposure_ms * 1e-3)
+                          exposure_s=None if suite.exposure_ms is None else suite.exposure_ms * 1e-3,
+                          optics_overrides=dict(suite.optics_set))
     except InputError as exc:
         raise ConfigError(f"{suite.source}: scene {scene.name!r}, pose {pose.name!r}, camera {camera!r}: {exc}") from None
 

@@ -9,6 +9,7 @@ A suite file::
     exposure_ms = 10.0                  # optional; default auto-exposure
     probe = "paper"                     # optional: a probe in probes/ or a probe TOML file (default the paper's)
     probe_set = { transmission_spread = 0.0 }   # optional slsim.projector.ProjectorConfig fields overriding the probe's
+    optics_set = { defocus = false }    # optional slsim.optics.OpticsConfig fields overriding the sensor camera's
     capture = { mode = "sequential" }   # optional slsim.settings.CaptureSettings fields (default: auto)
     render = { max_depth = 4 }          # optional slsim.settings.RenderSettings fields but spp and seed
     spp = 4
@@ -133,6 +134,7 @@ class Suite:
     sensor_set: tuple[tuple[str, Any], ...] = ()
     probe: str | None = None
     probe_set: tuple[tuple[str, Any], ...] = ()
+    optics_set: tuple[tuple[str, Any], ...] = ()
     capture: tuple[tuple[str, Any], ...] = ()
     render: tuple[tuple[str, Any], ...] = ()
     #: (camera label, calibration file path, its sha256) per camera; () = each frame's true calibration
@@ -191,7 +193,8 @@ class Suite:
                 "height_px": self.height_px, "methods": list(self.methods), "seeds": list(self.seeds),
                 "manual": self.manual, "tolerance": dict(self.tolerance), "identify": dict(self.identify),
                 "sensor_set": dict(self.sensor_set), "probe": self.probe,
-                **({"probe_set": dict(self.probe_set)} if self.probe_set else {}), "capture": dict(self.capture),
+                **({"probe_set": dict(self.probe_set)} if self.probe_set else {}),
+                **({"optics_set": dict(self.optics_set)} if self.optics_set else {}), "capture": dict(self.capture),
                 "render": dict(self.render),
                 "calibration": None if not self.calibration else
                 {label: {"file": Path(file).name, "sha256": digest} for label, file, digest in self.calibration},
@@ -381,6 +384,7 @@ def load_suite(path: str | Path) -> Suite:
 
 def suite_from_table(data: dict, path: Path) -> Suite:
     """Validate a suite table (a suite file's content; relative paths are relative to ``path``)."""
+    from slsim.optics import OpticsConfig
     from slsim.projector import ProjectorConfig, load_probe
     from slsim.sensor import SensorConfig, load_sensor
     from slsim.settings import CaptureSettings, RenderSettings
@@ -388,8 +392,8 @@ def suite_from_table(data: dict, path: Path) -> Suite:
     src = str(path)
     check_keys(data, source=src, section="", required=("name", "scene", "cameras"),
                optional=("sensor", "sensor_set", "exposure_ms", "spp", "width_px", "height_px", "methods", "seeds",
-                         "manual", "tolerance", "identify", "description", "probe", "probe_set", "capture",
-                         "render", "calibration"))
+                         "manual", "tolerance", "identify", "description", "probe", "probe_set", "optics_set",
+                         "capture", "render", "calibration"))
     if not isinstance(data["scene"], list) or not data["scene"]:
         raise ConfigError(f"{src}: scene: expected one or more [[scene]] tables")
     scenes = tuple(_scene(t, source=path, field=f"scene[{i}]") for i, t in enumerate(data["scene"]))
@@ -430,6 +434,15 @@ def suite_from_table(data: dict, path: Path) -> Suite:
         raise ConfigError(f"{src}: probe_set: expected a table of probe fields, got {probe_set!r}")
     check_keys(probe_set, source=src, section="probe_set", required=(),
                optional=tuple(f.name for f in fields(ProjectorConfig)))
+    optics_set = data.get("optics_set", {})
+    if not isinstance(optics_set, dict) or (optics_set and sensor is None):
+        raise ConfigError(f"{src}: optics_set: expected a table of optics fields with a sensor, got {optics_set!r}")
+    check_keys(optics_set, source=src, section="optics_set", required=(),
+               optional=tuple(f.name for f in fields(OpticsConfig)))
+    try:
+        OpticsConfig(**optics_set)  # a bad value fails here, naming the field
+    except ConfigError as exc:
+        raise ConfigError(f"{src}: optics_set: {exc}") from None
     capture = _settings(CaptureSettings, data.get("capture", {}), src, "capture", skip=())
     render = _settings(RenderSettings, data.get("render", {}), src, "render", skip=("spp", "seed"))
     cameras = tuple(_camera(c, path) for c in _str_list(data, "cameras", source=src))
@@ -437,7 +450,8 @@ def suite_from_table(data: dict, path: Path) -> Suite:
         _calibration(data["calibration"], source=path, cameras=cameras, size=_frame_size(sensor, size))
     suite = Suite(name=str(data["name"]), source=path, scenes=scenes, calibration=calibration,
                   identify=_identify(data.get("identify", {}), src),
-                  probe=probe, probe_set=tuple(probe_set.items()), capture=tuple(capture.items()),
+                  probe=probe, probe_set=tuple(probe_set.items()), optics_set=tuple(optics_set.items()),
+                  capture=tuple(capture.items()),
                   render=tuple(render.items()),
                   cameras=cameras,
                   sensor=sensor, sensor_set=tuple(sensor_set.items()),

@@ -73,8 +73,8 @@ def make_frame(spec: FrameSpec, *, variant: str | None = None, progress: Progres
     all channels at once, the first exposure's pose) into ``white_image`` (and ``white_image_dn``
     through the sensor, auto-exposed on its own): the calibration and texture image. ``spec.optics``:
     the rendered bands (and the white image) pass the endoscope's optics (slsim.optics) before the
-    sensor; the truth (spots, labels, depth) stays the geometric ray-cast one, without blur or
-    lateral chromatic aberration. ``stages``:
+    sensor (defocused by the depth truth); the truth (spots, labels, depth) stays the geometric ray-cast
+    one, without blur or lateral chromatic aberration. ``stages``:
     records the wall and CPU seconds of scene, render, truth, white light and sensor (slio.timing).
     """
     spec.check_memory()
@@ -114,12 +114,15 @@ def make_frame(spec: FrameSpec, *, variant: str | None = None, progress: Progres
             white = render_image(scene.at_time(times[0]), camera, rendered_set, projector,
                                  replace(settings, illumination="white", seed=_band_seed(settings.seed, 2000)),
                                  lambda fraction, message: progress(1.0, f"white light: {message}"))
+    truths = [(t, *truth_at[t if scene.motion is not None else 0.0]) for t in times]
     if not spec.optics.is_ideal:
         with stages("optics"):
-            image = _through_optics(image, spec.optics, camera, filter_set)
+            # defocus: each channel blurred by the depth of the pass that rendered it
+            depth_of = {c: truth_at[t][1].depth_mm for t, channels in passes for c in channels}
+            depth = depth_of[0] if len(passes) == 1 else np.stack([depth_of[c] for c in everything])
+            image = _through_optics(image, spec.optics, camera, filter_set, depth)
             if spec.white_image:
-                white = _through_optics(white, spec.optics, camera, filter_set)
-    truths = [(t, *truth_at[t if scene.motion is not None else 0.0]) for t in times]
+                white = _through_optics(white, spec.optics, camera, filter_set, truths[0][2].depth_mm)
     _, spots, pixels = truths[0]
     record = {"record_version": RECORD_VERSION, "variant": chosen, "versions": package_versions(), **spec.to_dict()}
     optional: dict = {}
@@ -145,13 +148,15 @@ def make_frame(spec: FrameSpec, *, variant: str | None = None, progress: Progres
                  record=record, image_units=units, **optional)
 
 
-def _through_optics(image: np.ndarray, config: optics.OpticsConfig, camera: CameraConfig, filter_set) -> np.ndarray:
+def _through_optics(image: np.ndarray, config: optics.OpticsConfig, camera: CameraConfig, filter_set,
+                    depth_mm: np.ndarray) -> np.ndarray:
     """Optics stage (slsim.optics): the rendered bands (H, W, C) through the endoscope, each at its centre
-    wavelength, about the principal point. The truth stays the geometric (ray-cast) one."""
+    wavelength, about the principal point, defocused by ``depth_mm`` ((H, W) or (C, H, W): the pixel truth's
+    depth). The truth stays the geometric (ray-cast) one."""
     K = camera.K
     return optics.apply_optics(image, config, band_wavelength_nm=optics.band_centres_nm(filter_set),
                                principal_point_px=(float(K[0, 2]), float(K[1, 2])), focal_px=camera.focal_px,
-                               pixel_pitch_um=camera.pixel_pitch_um)
+                               pixel_pitch_um=camera.pixel_pitch_um, depth_mm=depth_mm)
 
 
 def _expose(radiance: np.ndarray, groups: list[list[int]], camera: CameraConfig, sensor: SensorConfig,

@@ -91,3 +91,35 @@ def test_a_bad_probe_set_names_the_field(tmp_path, line, match):
         f'name = "bad"\ncameras = ["ms8"]\nsensor = "none"\n{line}\n[[scene]]\nfile = "{REPO / "scenes" / "plane.toml"}"\n')
     with pytest.raises(ConfigError, match=match):
         load_suite(tmp_path / "suite.toml")
+
+
+def test_optics_set_overrides_the_camera_files_optics(tmp_path):
+    """optics_set (issue 18's error budget: the depth of field off, the rest of the endoscope kept)
+    replaces fields of the sensor camera file's [optics] in every frame's spec, and so in its record."""
+    from slbench.run import frame_spec_of
+
+    (tmp_path / "suite.toml").write_text(
+        'name = "optics"\ncameras = ["ms8"]\nsensor = "icx204_rigid_endoscope"\nwidth_px = 96\nheight_px = 72\n'
+        'optics_set = { defocus = false, aberration_sigma_um = 2.0 }\n'
+        f'[[scene]]\nfile = "{REPO / "scenes" / "plane.toml"}"\n')
+    suite = load_suite(tmp_path / "suite.toml")
+    scene = suite.scenes[0]
+    spec = frame_spec_of(suite, scene, scene.poses[0], "ms8", 0)
+    assert not spec.optics.defocus and spec.optics.aberration_sigma_um == 2.0
+    assert spec.optics.blur and spec.optics.lateral_ca                # the file's other fields kept
+    assert spec.to_dict()["optics"]["aberration_sigma_um"] == 2.0 and "defocus" not in spec.to_dict()["optics"]
+    assert suite.to_dict()["optics_set"] == {"defocus": False, "aberration_sigma_um": 2.0}
+
+
+@pytest.mark.parametrize("line, match", [
+    ("optics_set = { defocuss = false }", r"optics_set\.defocuss: unknown field"),
+    ("optics_set = { defocus = 1 }", r"optics_set: optics\.defocus: expected true or false, got 1"),
+    ("optics_set = { focus_distance_mm = -5.0 }", r"optics_set: optics\.focus_distance_mm: expected a distance > 0"),
+    ('sensor = "none"\noptics_set = { defocus = false }', r"optics_set: expected a table of optics fields with a sensor")])
+def test_a_bad_optics_set_names_the_field(tmp_path, line, match):
+    from slio.validate import ConfigError
+
+    (tmp_path / "suite.toml").write_text(
+        f'name = "bad"\ncameras = ["ms8"]\n{line}\n[[scene]]\nfile = "{REPO / "scenes" / "plane.toml"}"\n')
+    with pytest.raises(ConfigError, match=match):
+        load_suite(tmp_path / "suite.toml")
