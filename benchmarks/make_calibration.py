@@ -1,12 +1,13 @@
 """An estimated calibration of the realistic profile (benchmarks/suites/heart_realistic.toml), reproducibly.
 
 Renders the calibration set in the realistic profile (``slsim calibration-set``: the 8-band camera ms8,
-1024 x 768, the icx204 CCD through the rigid endoscope (blur, lateral colour, field stop, vignetting),
+1024 x 768, the icx204 CCD through the rigid endoscope (depth of field, blur, lateral colour, field stop,
+vignetting),
 the realistic probe (transmission spread, damaged fibres), 8 spot-carrying + 8 field board poses: the
 project's default, the paper gives no number; 8 spp), with the board of
 benchmarks/calibrations/board_realistic.toml (printed 0.2 % large: a modelled printing scale error;
-flat: a bow is not modelled), then calibrates it as a user would (``slrecon calibrate``: the decoder's
-spots, not the truth's; the nominal 5.0 mm squares; ``--zero-tangent``, as docs/calibration.md
+bowed 0.15 mm, its centre proud of its corners: a modelled unflatness), then calibrates it as a user
+would (``slrecon calibrate``: the decoder's spots, not the truth's; the nominal 5.0 mm squares; ``--zero-tangent``, as docs/calibration.md
 recommends for a centred endoscope lens) and writes
 
   benchmarks/calibrations/heart_realistic_ms8.json   the calibration (slbench suites' ``calibration``)
@@ -109,13 +110,17 @@ def markdown(runs: dict[str, dict], spp: int) -> str:
     def row(name, cell):
         return f"| {name} | " + " | ".join(cell(x) for x in r) + " |"
 
+    from slio.validate import read_toml
+
+    bow_mm = read_toml(BOARD, what="calibration board")["shape"][0].get("bow_mm", 0.0)
     lines = ["# Estimated calibration of the realistic profile (ms8, 1024 x 768)", "",
              f"`.venv/bin/python benchmarks/make_calibration.py` (spp {spp}): `slsim calibration-set --camera ms8 "
              f"--sensor icx204_rigid_endoscope --probe realistic --poses 8 --field-poses 8 --scene "
              f"benchmarks/calibrations/board_realistic.toml`, then `slrecon calibrate POSES --zero-tangent --board 9x6 "
              f"--square-mm 5.0 --hollow-fraction 0.5`. 8 spot-carrying + 8 field poses: the project's default (the "
              f"paper gives no number of poses). The board is printed 0.2 % large (5.01 mm squares, calibrated as "
-             f"5.0 mm: a modelled printing scale error) and flat (a bow is not modelled). Errors against the "
+             f"5.0 mm: a modelled printing scale error) and bowed {bow_mm} mm (its centre proud of its corners; "
+             f"calibrated as a plane: a modelled unflatness). Errors against the "
              f"simulator's truth; the first column is the committed `heart_realistic_ms8.json`, the others "
              f"calibrate the same rendered set differently, for attribution.", "",
              "| | " + " | ".join(cols) + " |", "|---|" + "---:|" * len(cols),

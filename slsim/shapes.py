@@ -18,6 +18,8 @@ import numpy as np
 import trimesh
 
 INK_OFFSET_MM = 0.01  # the checkerboard ink lies this far in front of the board (no coplanar faces)
+BOW_EDGE_MM = 2.0      # a bowed board's triangles: the chord of a 0.5 mm bow over 2 mm sags < 1 um
+MAX_BOW_FRACTION = 0.05  # a bow beyond 5 % of the half diagonal is no longer a board
 
 
 # --- argument checks -------------------------------------------------------------------------------
@@ -208,9 +210,17 @@ def _checkerboard_layout(squares, square_mm: float, border_mm: float, hollow_fra
     return cols, rows, side
 
 
+def board_bow_mm(u_mm, v_mm, *, bow_mm: float, half_diagonal_mm: float) -> np.ndarray:
+    """Out-of-plane displacement of a bowed board, mm, along its outward normal at board coordinates
+    (u, v) (mm from the front face's centre): the paraboloid bow (1 - (u^2 + v^2) / R^2), R the front
+    face's half diagonal, so the centre stands ``bow_mm`` proud of the corners (negative: dished)."""
+    return bow_mm * (1.0 - (np.square(u_mm) + np.square(v_mm)) / half_diagonal_mm ** 2)
+
+
 def checkerboard(*, center_mm=(28.0, 0.0, 100.0), normal=(0.0, 0.0, -1.0), squares=(10, 7),
                  square_mm: float = 5.0, border_mm: float = 5.0, thickness_mm: float = 3.0,
-                 hollow_fraction: float = 0.5, rotation_deg: float = 0.0) -> tuple[trimesh.Trimesh, trimesh.Trimesh]:
+                 hollow_fraction: float = 0.5, rotation_deg: float = 0.0,
+                 bow_mm: float = 0.0) -> tuple[trimesh.Trimesh, trimesh.Trimesh]:
     """The paper's "hollow" calibration checkerboard: ``(white_mesh, ink_mesh)``.
 
     ``squares`` (cols, rows) of side ``square_mm``, the square at the top-left (as the camera sees a
@@ -219,13 +229,25 @@ def checkerboard(*, center_mm=(28.0, 0.0, 100.0), normal=(0.0, 0.0, -1.0), squar
     while the X-corners stay detectable. ``white_mesh``: the closed board, a :func:`slab` of the squares
     plus ``border_mm`` of white margin, front face centred at ``center_mm`` with outward ``normal``.
     ``ink_mesh``: the frames as flat triangles (8 per frame) facing ``normal``, INK_OFFSET_MM in front of
-    the board; not closed.
+    the board; not closed. ``bow_mm``: the board's unflatness, ``board_bow_mm`` (0: flat; otherwise the
+    board is subdivided to BOW_EDGE_MM triangles and every vertex, ink included, moved along the normal).
     """
     cols, rows, side = _checkerboard_layout(squares, square_mm, border_mm, hollow_fraction)
     centre = _vector(center_mm, "center_mm", 3)
     frame = surface_frame(normal, rotation_deg)
-    white = slab(center_mm=centre, normal=normal, size_mm=(cols * side + 2 * border_mm, rows * side + 2 * border_mm),
-                 thickness_mm=thickness_mm, rotation_deg=rotation_deg)
+    size = (cols * side + 2 * border_mm, rows * side + 2 * border_mm)
+    half_diagonal = float(np.hypot(*size)) / 2
+    bow = _number(bow_mm, "bow_mm")
+    if not abs(bow) <= MAX_BOW_FRACTION * half_diagonal:
+        raise ValueError(f"bow_mm: expected |bow| <= {MAX_BOW_FRACTION} x the board's half diagonal "
+                         f"({MAX_BOW_FRACTION * half_diagonal:.2f} mm), got {bow_mm!r}")
+    white = slab(center_mm=centre, normal=normal, size_mm=size, thickness_mm=thickness_mm, rotation_deg=rotation_deg)
+    if bow != 0:
+        white = white.subdivide_to_size(BOW_EDGE_MM)
+        local = (white.vertices - centre) @ frame  # (u, v, along the normal)
+        white = trimesh.Trimesh(white.vertices + board_bow_mm(local[:, 0], local[:, 1], bow_mm=bow,
+                                                              half_diagonal_mm=half_diagonal)[:, None] * frame[:, 2],
+                                white.faces, process=False)
     col, row = np.nonzero((np.add.outer(np.arange(cols), np.arange(rows)) % 2) == 0)
     u0 = (col - cols / 2) * side  # top-left corner of each dark square, board coordinates (mm)
     v0 = (row - rows / 2) * side
@@ -233,7 +255,8 @@ def checkerboard(*, center_mm=(28.0, 0.0, 100.0), normal=(0.0, 0.0, -1.0), squar
     inner = (outer - side / 2) * hollow_fraction + side / 2
     square = np.concatenate([outer, inner])  # 8 (u, v) corners of one frame, outer then inner loop
     uv = np.stack([u0, v0], -1)[:, None, :] + square[None]  # (S, 8, 2)
-    points = centre + INK_OFFSET_MM * frame[:, 2] + uv[..., 0:1] * frame[:, 0] + uv[..., 1:2] * frame[:, 1]
+    lift = INK_OFFSET_MM + board_bow_mm(uv[..., 0:1], uv[..., 1:2], bow_mm=bow, half_diagonal_mm=half_diagonal)
+    points = centre + lift * frame[:, 2] + uv[..., 0:1] * frame[:, 0] + uv[..., 1:2] * frame[:, 1]
     ring = np.arange(4)
     one = np.concatenate([np.stack([ring, (ring + 1) % 4, 4 + (ring + 1) % 4], -1),
                           np.stack([ring, 4 + (ring + 1) % 4, 4 + ring], -1)])  # e1 x e2 = -n: reversed below
@@ -244,7 +267,7 @@ def checkerboard(*, center_mm=(28.0, 0.0, 100.0), normal=(0.0, 0.0, -1.0), squar
 
 def checkerboard_corners_mm(*, center_mm=(28.0, 0.0, 100.0), normal=(0.0, 0.0, -1.0), squares=(10, 7),
                             square_mm: float = 5.0, border_mm: float = 5.0, thickness_mm: float = 3.0,
-                            hollow_fraction: float = 0.5, rotation_deg: float = 0.0) -> np.ndarray:
+                            hollow_fraction: float = 0.5, rotation_deg: float = 0.0, bow_mm: float = 0.0) -> np.ndarray:
     """((cols-1) * (rows-1), 3) inner corners of :func:`checkerboard` (same arguments) on the ink, mm.
 
     Row-major from the corner of the top-left (dark) square, along e1 then e2: the order in which
@@ -258,7 +281,10 @@ def checkerboard_corners_mm(*, center_mm=(28.0, 0.0, 100.0), normal=(0.0, 0.0, -
     centre = _vector(center_mm, "center_mm", 3)
     e1, e2, n = surface_frame(normal, rotation_deg).T
     v, u = np.meshgrid((np.arange(1, rows) - rows / 2) * side, (np.arange(1, cols) - cols / 2) * side, indexing="ij")
-    return centre + INK_OFFSET_MM * n + u.reshape(-1, 1) * e1 + v.reshape(-1, 1) * e2
+    u, v = u.reshape(-1, 1), v.reshape(-1, 1)
+    half_diagonal = float(np.hypot(cols * side + 2 * border_mm, rows * side + 2 * border_mm)) / 2
+    lift = INK_OFFSET_MM + board_bow_mm(u, v, bow_mm=_number(bow_mm, "bow_mm"), half_diagonal_mm=half_diagonal)
+    return centre + lift * n + u * e1 + v * e2
 
 
 def checkerboard_pose(*, index: int, n_poses: int = 8, squares=(10, 7), square_mm: float = 5.0,

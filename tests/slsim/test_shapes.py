@@ -198,7 +198,30 @@ def test_checkerboard_ink_frames():
     np.testing.assert_allclose(corners[1, :2] - corners[0, :2], [side, 0.0])  # row-major along +x
 
 
+def test_a_bowed_board_is_found_where_its_bowed_corners_project():
+    """bow_mm (the realistic board's unflatness): OpenCV finds the corners where checkerboard_corners_mm
+    puts the bowed ones, and not where the flat board's are; the ink stays on the bowed, closed board."""
+    import trimesh
+
+    pose = dict(center_mm=(5.0, -3.0, 100.0), normal=(0.3, 0.0, -1.0), rotation_deg=-10.0)
+    bow = 1.5  # exaggerated (the realistic board's is 0.15 mm) so that it moves the corners by ~1-2 px
+    detected, expected = _detect({**pose, "bow_mm": bow}, fx=600.0, hollow_fraction=0.5)
+    _, flat = _detect(pose, fx=600.0, hollow_fraction=0.5)
+    assert np.abs(detected - expected).max() < 0.5        # as for the flat board (0.5 px: the fillPoly bias)
+    assert np.abs(detected - flat).max() > 1.0            # the bow is seen: the flat corners are off
+    white, ink = shapes.checkerboard(**pose, bow_mm=bow)
+    assert white.is_watertight
+    # the ink lies INK_OFFSET_MM in front of the bowed board's front face (trimesh's own distance query;
+    # the 2 mm triangles' chords sag < 1 um below the paraboloid)
+    gap = trimesh.proximity.ProximityQuery(white).signed_distance(ink.vertices)
+    np.testing.assert_allclose(np.abs(gap), shapes.INK_OFFSET_MM, atol=1e-3)
+    normal = np.array(pose["normal"]) / np.linalg.norm(pose["normal"])
+    proud = (white.vertices - np.array(pose["center_mm"])) @ normal
+    assert proud.max() == pytest.approx(bow, abs=1e-9)   # the centre stands bow_mm proud of the corners
+
+
 @pytest.mark.parametrize("build, kwargs, field", [
+    (shapes.checkerboard, dict(bow_mm=5.0), "bow_mm"),
     (shapes.slab, dict(size_mm=(-1.0, 10.0)), "size_mm"),
     (shapes.slab, dict(thickness_mm=0.0), "thickness_mm"),
     (shapes.slab, dict(normal=(0.0, 0.0, 0.0)), "normal"),
