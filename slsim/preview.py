@@ -33,9 +33,19 @@ def channel_colours(peak_wavelength_nm: np.ndarray) -> np.ndarray:
     return rgb / np.maximum(rgb.max(axis=1, keepdims=True), 1e-12)
 
 
-def srgb_encode(linear: np.ndarray) -> np.ndarray:
-    """The sRGB transfer function (IEC 61966-2-1) of linear values in [0, 1]."""
-    return np.where(linear <= 0.0031308, linear * 12.92, 1.055 * linear ** (1 / 2.4) - 0.055)
+@lru_cache(maxsize=1)
+def srgb_thresholds() -> np.ndarray:
+    """(255,) float64: the linear value at which the 8-bit sRGB code reaches k = 1..255, i.e. where the
+    transfer function (IEC 61966-2-1) reaches (k - 1/2) / 255: its inverse there, y / 12.92 below
+    y = 0.04045, ((y + 0.055) / 1.055)^2.4 above."""
+    y = (np.arange(1, 256) - 0.5) / 255
+    return np.where(y <= 0.04045, y / 12.92, ((y + 0.055) / 1.055) ** 2.4)
+
+
+def srgb_levels(linear: np.ndarray) -> np.ndarray:
+    """8-bit sRGB codes of linear values in [0, 1]: round(255 srgb(x)), as the count of
+    ``srgb_thresholds`` at or below x (a table lookup, not a power per pixel)."""
+    return np.searchsorted(srgb_thresholds(), linear, side="right").astype(np.uint8)
 
 
 def false_colour(image: np.ndarray, peak_wavelength_nm: np.ndarray) -> np.ndarray:
@@ -45,7 +55,7 @@ def false_colour(image: np.ndarray, peak_wavelength_nm: np.ndarray) -> np.ndarra
     rgb = np.tensordot(np.asarray(image, dtype=np.float64), colours, axes=([2], [0]))
     scale = np.percentile(rgb, 99.9)
     rgb = np.clip(rgb / (scale if scale > 0 else 1.0), 0.0, 1.0)
-    return np.round(255 * srgb_encode(rgb)).astype(np.uint8)
+    return srgb_levels(rgb)
 
 
 def draw_labels(picture: np.ndarray, uv_px: np.ndarray, labels: np.ndarray) -> np.ndarray:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import colour
 import numpy as np
-import pytest
 
 from slsim import preview
 from slsim.grid import WAVELENGTH_GRID_NM
@@ -29,7 +28,14 @@ def test_the_wavelength_colour_table_is_colour_sciences_computation():
     assert preview.channel_colours([450.0])[0].argmax() == 2 and preview.channel_colours([650.0])[0].argmax() == 0
 
 
-def test_srgb_encoding_is_the_standard_transfer_function():
-    x = np.concatenate([np.linspace(0.0, 0.01, 1001), np.random.default_rng(1).random(10_000)])
-    np.testing.assert_allclose(preview.srgb_encode(x), colour.cctf_encoding(x), rtol=0, atol=1e-15)
-    assert preview.srgb_encode(np.array([0.0, 1.0])).tolist() == pytest.approx([0.0, 1.0], abs=1e-15)
+def test_srgb_codes_are_the_standard_transfer_function_rounded():
+    """srgb_levels (a threshold lookup) = round(255 x colour-science's sRGB encoding) on a dense and a
+    random sample, and either side of every threshold (1e-12 away: clear of float64 rounding, which
+    can make a value within ~1e-16 of a threshold round either way in either computation)."""
+    t = preview.srgb_thresholds()
+    x = np.concatenate([np.linspace(0.0, 1.0, 100_001), np.random.default_rng(1).random(100_000),
+                        t - 1e-12, t + 1e-12, [0.0, 1.0]])
+    expected = np.round(255 * colour.cctf_encoding(x)).astype(np.uint8)
+    assert np.array_equal(preview.srgb_levels(x), expected)
+    assert preview.srgb_levels(np.array([0.0, 1.0])).tolist() == [0, 255]
+    assert np.all(np.diff(t) > 0)  # one threshold per code: the lookup is well defined
