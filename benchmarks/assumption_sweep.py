@@ -4,19 +4,25 @@ plausible range (issue 18, part 3: the error budget's sensitivity to what is ass
 Base: a realistic suite (default benchmarks/suites/heart_realistic.toml) decoded and reconstructed
 with each frame's true calibration: the estimated calibration was estimated with the base
 assumptions (benchmarks/make_calibration.py), so with it a changed camera or probe would measure the
-mismatch, not the assumption. Each assumption is set to its low and to its high value in turn, every
-other value at the base; the suite is run through slbench (frames cached: a second run decodes only).
+mismatch, not the assumption. The calibration board's own assumption (its bow) is the exception: it
+acts only through the estimated calibration, so each of its values is calibrated again
+(make_calibration.estimate on a board file with that bow) and compared with the suite's own estimated
+calibration. Each assumption is set to its low and to its high value in turn, every other value at
+the base; the suite is run through slbench (frames cached: a second run decodes only).
 
 ``ASSUMPTIONS``: the modelled values of the realistic profile that can move a decoder's result, each
 with its base and a plausible range, and why that range (none of them is a measurement of the
 paper's device; the ranges are the project's judgement of what such a device could have):
   residual aberration blur   cameras/icx204_rigid_endoscope.toml [optics] aberration_sigma_um
   lateral colour             the same file, lateral_ca_per_nm
+  camera focus distance      the same file, focus_distance_mm (the depth of field's sharp depth)
+  axial colour               the same file, axial_ca_per_nm
   fibre transmission spread  probes/realistic.toml transmission_spread
   GRIN pupil aberration      probes/realistic.toml grin_pupil_aberration_mm
   white light left on        render.white_light_power_w (the endoscope light during SL capture)
   read noise                 the sensor's read_noise_e (sensor_set)
   optics transmission        the endoscope + coupler transmission (sensor_set optics_transmission)
+  calibration board bow      benchmarks/calibrations/board_realistic.toml bow_mm (with the estimated calibration)
 
     .venv/bin/python benchmarks/assumption_sweep.py [--suite S] [--cache DIR] [--work DIR]
 
@@ -53,7 +59,8 @@ DEFAULT_SUITE = REPO / "benchmarks" / "suites" / "heart_realistic.toml"
 class Assumption:
     """One modelled value: where it lives (``where``: "optics" = the suite's camera file's [optics],
     "probe" = the suite's probe file's [probe], "render" = the suite's render table, "sensor_set" =
-    the sensor's fields), its key, its base value, the values tried and why that range."""
+    the sensor's fields, "board" = make_calibration's board file), its key, its base value, the values
+    tried and why that range."""
 
     name: str
     where: str
@@ -68,6 +75,10 @@ ASSUMPTIONS = (
                "0.5-2 px (2.3-9.3 um) Gaussian sigma: a sharp to a soft standard-definition rod-lens endoscope"),
     Assumption("lateral colour", "optics", "lateral_ca_per_nm", 1.5e-5, (0.0, 3.0e-5),
                "0 to 1 % magnification difference over 420-750 nm: a corrected to a poorly corrected relay"),
+    Assumption("camera focus distance", "optics", "focus_distance_mm", 100.0, (80.0, 130.0),
+               "80-130 mm: the coupler focused anywhere from in front of the phantom to behind its far side"),
+    Assumption("axial colour", "optics", "axial_ca_per_nm", 7e-7, (0.0, 2.2e-5),
+               "0 to an uncorrected singlet's (its power's dispersion f / V, V = 64 over the F-C lines)"),
     Assumption("fibre transmission spread", "probe", "transmission_spread", 0.15, (0.05, 0.30),
                "5-30 % relative std of fibre throughput in an incoherent multimode bundle"),
     Assumption("GRIN pupil aberration", "probe", "grin_pupil_aberration_mm", 2.5, (0.0, 10.0),
@@ -78,6 +89,8 @@ ASSUMPTIONS = (
                "8-20 e- rms: the range of 2012-era interline CCD cameras"),
     Assumption("optics transmission", "sensor_set", "optics_transmission", 0.4, (0.2, 0.6),
                "0.2-0.6: a long, many-lens rigid endoscope and coupler to a short one"),
+    Assumption("calibration board bow", "board", "bow_mm", 0.15, (0.0, 0.3),
+               "0-0.3 mm over the 60 x 45 mm board: a flat (glass) target to a printed sheet on a warped board"),
 )
 
 
@@ -92,11 +105,24 @@ def _replaced(text: str, key: str, value: float, source: Path) -> str:
 
 def varied(table: dict, suite_path: Path, assumption: Assumption, value: float, work: Path) -> dict:
     """The suite table with ``assumption`` set to ``value`` and the true calibration (no ``calibration``);
-    a varied camera or probe file is written to ``work``."""
+    a varied camera or probe file is written to ``work``. A board assumption instead keeps an estimated
+    calibration: the one make_calibration.estimate makes from a board file with ``value``."""
     from slsim.camera import camera_file
     from slsim.projector import probe_file
 
     table = copy.deepcopy(table)
+    if assumption.where == "board":
+        import make_calibration
+
+        board = work / f"board_{assumption.key}_{value!r}.toml"
+        text = _replaced(make_calibration.BOARD.read_text(), assumption.key, value, make_calibration.BOARD)
+        if not board.is_file() or board.read_text() != text:
+            write_file_atomic(board, text)
+        calibration = work / f"calibration_{assumption.key}_{value!r}.json"
+        if not calibration.is_file():
+            make_calibration.estimate(calibration, board=board)
+        table["calibration"] = str(calibration)
+        return table
     table.pop("calibration", None)
     if assumption.where in ("optics", "probe"):
         suite = suite_from_table(table, suite_path)  # the camera and probe files, resolved as the suite does
@@ -158,25 +184,32 @@ def main() -> int:
 
     base_table = copy.deepcopy(table)
     base_table.pop("calibration", None)
-    base = run("base", base_table)
+    bases = {"true": run("base", base_table)}
+    if any(a.where == "board" for a in ASSUMPTIONS) and "calibration" in table:
+        bases["estimated"] = run("base, estimated calibration", table)
     rows, spread = [], {}
     for a in ASSUMPTIONS:
+        if a.where == "board" and "estimated" not in bases:
+            continue  # a suite without an estimated calibration has no board
+        base = bases["estimated" if a.where == "board" else "true"]
         scored = {a.base: base}
         for value in a.values:
             scored[value] = run(f"{a.name} = {value:g}", varied(table, suite_path, a, value, args.work))
         for value in sorted(scored):
             rows.append({"assumption": a.name, "key": a.key, "where": a.where, "value": value,
-                         "base": value == a.base, "scores": scored[value]})
+                         "base": value == a.base, "scores": scored[value],
+                         "calibration": "estimated" if a.where == "board" else "true"})
         spread[a.name] = (f"{min(scored):g}-{max(scored):g}", {
             k: {m: max(abs(scored[v][k][m] - base[k][m]) for v in scored) for m in METRICS if m in base[k]}
             for k in base})
-    keys = list(base)
+    keys = list(bases["true"])
     text = (markdown(rows, keys) + "\n\nLargest move from the base over each range (identification Sen in points, "
             "mean surface error in mm):\n\n" + spread_markdown(spread, keys))
     print(text)
     why = "\n".join(f"- {a.name} (`{a.where}.{a.key}`, base {a.base:g}): {a.why}" for a in ASSUMPTIONS)
     write_file_atomic(out, json.dumps({"format": "assumption-sweep/1", "suite": str(suite_path.relative_to(REPO)),
-                                       "calibration": "each frame's true calibration", "rows": rows,
+                                       "calibration": "each frame's true calibration (the board's bow: estimated at each value)",
+                                       "rows": rows,
                                        "largest_move": {n: v for n, (_, v) in spread.items()},
                                        "ranges": {a.name: {"where": a.where, "key": a.key, "base": a.base,
                                                            "values": list(a.values), "why": a.why}
@@ -187,7 +220,9 @@ def main() -> int:
                       f"`.venv/bin/python benchmarks/assumption_sweep.py --suite {suite_path.relative_to(REPO)}`: "
                       "each assumption at its low and high value, every other at the base; identification Sen / "
                       "Pre and mean surface error after ICP, means over frames, each frame's true calibration "
-                      "(the estimated one fits the base assumptions only). The ranges, and why:\n\n"
+                      "(the estimated one fits the base assumptions only), but for the calibration board's bow, "
+                      "which is calibrated again at each value (the suite's estimated calibration is its base). "
+                      "The ranges, and why:\n\n"
                       f"{why}\n\n{text}\n")
     print(f"wrote {out} (.md)")
     return 0

@@ -41,36 +41,41 @@ RENDER = {"camera": "ms8", "sensor": "icx204_rigid_endoscope", "probe": "realist
 CALIBRATE = ["--zero-tangent", "--board", "9x6", "--hollow-fraction", "0.5"]
 
 
-def set_directory(spp: int, *, sensor: str = RENDER["sensor"], probe: str = RENDER["probe"]) -> Path:
+def set_directory(spp: int, *, sensor: str = RENDER["sensor"], probe: str = RENDER["probe"],
+                  board: Path = BOARD) -> Path:
     """Where the board set of these settings is kept: ~/.cache/slbench/calibration/<digest>, the digest of
-    what the named probe and camera files say (not only their names), the board and the slsim version."""
+    what the named probe, camera and board files say (not only their names) and the slsim version."""
     from slsim.camera import camera_file
     from slsim.projector import load_probe
 
-    key = hashlib.sha256(json.dumps({**RENDER, "sensor": sensor, "probe": probe, "spp": spp, "board": BOARD.read_text(),
+    key = hashlib.sha256(json.dumps({**RENDER, "sensor": sensor, "probe": probe, "spp": spp, "board": board.read_text(),
                                      "probe_config": load_probe(probe).to_dict(),
                                      "camera_file": camera_file(sensor).read_text(),
                                      "slsim": metadata.version("slsim")}, sort_keys=True).encode()).hexdigest()[:16]
     return Path.home() / ".cache" / "slbench" / "calibration" / f"heart_realistic_ms8-{key}"
 
 
-def render_set(work: Path, spp: int, *, sensor: str = RENDER["sensor"], probe: str = RENDER["probe"]) -> list[Path]:
+def render_set(work: Path, spp: int, *, sensor: str = RENDER["sensor"], probe: str = RENDER["probe"],
+               board: Path = BOARD) -> list[Path]:
     """The rendered board poses (``slsim calibration-set``; poses on disk are kept)."""
     from slsim.cli import main as slsim_main
 
     argv = ["calibration-set", "--out", str(work), "--camera", RENDER["camera"], "--sensor", sensor,
             "--probe", probe, "--poses", str(RENDER["poses"]), "--field-poses", str(RENDER["field_poses"]),
-            "--spp", str(spp), "--scene", str(BOARD)]
+            "--spp", str(spp), "--scene", str(board)]
     if slsim_main(argv) != 0:
         raise SystemExit(f"slsim {' '.join(argv)} failed")
     return sorted(work.glob("pose*"), key=lambda p: int(p.name[4:]))
 
 
-def estimate(out: Path, *, sensor: str = RENDER["sensor"], probe: str = RENDER["probe"], spp: int = 8) -> list[Path]:
+def estimate(out: Path, *, sensor: str = RENDER["sensor"], probe: str = RENDER["probe"], board: Path = BOARD,
+             spp: int = 8) -> list[Path]:
     """The calibration a user would estimate through this camera (``sensor``: a camera name or file) and
-    probe (a name or file): the board set rendered (or kept from an earlier run) and ``slrecon calibrate``
-    on its decoded spots with the nominal board, written to ``out``. Returns the pose directories."""
-    poses = render_set(set_directory(spp, sensor=sensor, probe=probe), spp, sensor=sensor, probe=probe)
+    probe (a name or file) from this board (a calibration scene file): the board set rendered (or kept
+    from an earlier run) and ``slrecon calibrate`` on its decoded spots with the nominal board, written to
+    ``out``. Returns the pose directories."""
+    poses = render_set(set_directory(spp, sensor=sensor, probe=probe, board=board), spp, sensor=sensor, probe=probe,
+                       board=board)
     calibrate(poses, out, "--square-mm", str(NOMINAL_SQUARE_MM))
     return poses
 
