@@ -11,9 +11,9 @@ blurred, vignetted signal. For band c, with lambda_c its centre wavelength (``ba
                  entrance pupil's radius D / 2 = f_px pitch / (2 N), mm, times f_px), V_c = 1 / d_f
                  + k_ax (lambda_c - lambda_ax) the vergence imaged sharp in band c (axial colour:
                  d_f the focus distance at lambda_ax). A scatter: each pixel's light leaves along its own
-                 disc (occlusion by nearer surfaces neglected); R is interpolated between discs of
-                 fixed radii, linearly in R^2, so a point's image keeps the variance R^2 / 4 of its
-                 disc. Light spread past the image's edge is lost
+                 disc (occlusion by nearer surfaces neglected), mixed from pixel-coverage disc kernels of
+                 fixed radii on their measured variances, so a point's image keeps the variance R^2 / 4
+                 of its disc. Light spread past the image's edge is lost
     lateral CA   the band's image magnified about the principal point (cx, cy) by
                  m_c = 1 + k_lat (lambda_c - lambda_ref): out(p) = in(c + (p - c) / m_c) / m_c^2
                  (bilinear, cv2.warpAffine; the 1 / m^2 keeps the band's energy)
@@ -49,8 +49,7 @@ from slsim.camera import CameraConfig, camera_file
 
 __all__ = ["OpticsConfig", "apply_optics", "band_centres_nm", "load_optics", "load_camera_optics", "psf_sigma_px",
            "magnification", "field_stop_transmission", "relative_illumination", "defocus_radius_px",
-           "defocus_plane", "defocus_weights", "disc_kernel",
-           "disc_levels", "sharp_vergence_per_mm"]
+           "defocus_plane", "defocus_weights", "disc_kernel", "disc_levels", "sharp_vergence_per_mm"]
 
 SWITCHES = ("defocus", "blur", "lateral_ca", "field_stop", "vignetting")
 KERNEL_RADIUS_SIGMAS = 6.0  # discrete Gaussian truncated at 6 sigma + 2 px: the lost tail is < 1e-8
@@ -287,6 +286,8 @@ def defocus_weights(radius_px: np.ndarray) -> list[DiscWeights]:
     point's image gets the variance R^2 / 4 of its disc. Levels no pixel uses are left out."""
     h, w = radius_px.shape
     radii, variances = disc_levels(float(radius_px.max()))
+    if len(radii) == 1:  # everything in focus
+        return [DiscWeights(0.0, slice(0, h), slice(0, w), np.ones((h, w), dtype=np.float32))]
     target = (radius_px.astype(np.float64) ** 2 / 4).ravel()
     upper = np.clip(np.searchsorted(variances, target), 1, len(radii) - 1)  # target in [v[upper-1], v[upper]]
     fraction = np.clip((target - variances[upper - 1]) / (variances[upper] - variances[upper - 1]), 0, 1)

@@ -55,6 +55,12 @@ def test_defocus_off_nan_depth_and_the_record():
     from slio.validate import ConfigError
     with pytest.raises(ConfigError, match="optics.focus_distance_mm"):
         OpticsConfig(focus_distance_mm=0.0)
+    # every pixel in focus, or no surface at all: the image passes unchanged (radius 0 everywhere)
+    image = np.random.default_rng(2).random((8, 8, 1), dtype=np.float32)
+    for depth in (np.full((8, 8), on.focus_distance_mm), np.full((8, 8), np.nan)):
+        out = apply_optics(image, on, band_wavelength_nm=np.array([on.axial_ca_reference_nm]),
+                           principal_point_px=(4.0, 4.0), focal_px=100.0, pixel_pitch_um=4.65, depth_mm=depth)
+        assert np.array_equal(out, image)
 
 
 @pytest.mark.parametrize("radius_px", [3.0, 3.7, 9.0])
