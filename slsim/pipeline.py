@@ -119,7 +119,8 @@ def make_frame(spec: FrameSpec, *, variant: str | None = None, progress: Progres
         with stages("optics"):
             # defocus: each channel blurred by the depth of the pass that rendered it
             depth_of = {c: truth_at[t][1].depth_mm for t, channels in passes for c in channels}
-            depth = depth_of[0] if len(passes) == 1 else np.stack([depth_of[c] for c in everything])
+            depth = None if not spec.optics.defocus else depth_of[0] if len(passes) == 1 else \
+                np.stack([depth_of[c] for c in everything])
             image = _through_optics(image, spec.optics, camera, filter_set, depth)
             if spec.white_image:
                 white = _through_optics(white, spec.optics, camera, filter_set, truths[0][2].depth_mm)
@@ -149,10 +150,10 @@ def make_frame(spec: FrameSpec, *, variant: str | None = None, progress: Progres
 
 
 def _through_optics(image: np.ndarray, config: optics.OpticsConfig, camera: CameraConfig, filter_set,
-                    depth_mm: np.ndarray) -> np.ndarray:
+                    depth_mm: np.ndarray | None) -> np.ndarray:
     """Optics stage (slsim.optics): the rendered bands (H, W, C) through the endoscope, each at its centre
     wavelength, about the principal point, defocused by ``depth_mm`` ((H, W) or (C, H, W): the pixel truth's
-    depth). The truth stays the geometric (ray-cast) one."""
+    depth; None without defocus). The truth stays the geometric (ray-cast) one."""
     K = camera.K
     return optics.apply_optics(image, config, band_wavelength_nm=optics.band_centres_nm(filter_set),
                                principal_point_px=(float(K[0, 2]), float(K[1, 2])), focal_px=camera.focal_px,
