@@ -177,3 +177,30 @@ def test_the_pipeline_defocuses_each_pixel_by_its_depth_truth():
     np.testing.assert_allclose(blurred.image, expected, rtol=2e-4, atol=1e-6 * float(expected.max()))
     assert blurred.record["optics"]["defocus"] is True and blurred.record["optics"]["focus_distance_mm"] == 40.0
     assert not np.allclose(blurred.image, sharp.image, atol=1e-3 * float(sharp.image.max()))
+
+
+def test_a_moving_scenes_bands_are_each_defocused_by_their_own_pass_depth(variant, projector, ms8):
+    """A sequential (filter-wheel) stack of a breathing plane: band c is rendered with the plane at its
+    own depth z(t_c), so its defocus is that pass's depth truth's, not the first pass's."""
+    from slsim.pipeline import make_frame
+    from slsim.scene import scene_from_dict
+    from slsim.settings import RenderSettings
+    from slsim.truth import pixel_truth
+    from tests.conftest import SMALL_CAMERA, spec_of
+
+    scene = scene_from_dict({
+        "name": "breathing", "motion": {"amplitude_mm": [0.0, 0.0, 20.0], "period_s": 0.5},
+        "shape": [{"type": "plane", "center_mm": [0.0, 0.0, 80.0], "normal": [0.0, 0.0, -1.0],
+                   "size_mm": [400.0, 400.0], "albedo": 0.8}]}, source="breathing")
+    plain = spec_of(scene, SMALL_CAMERA, ms8, RenderSettings(spp=2, seed=4), projector=projector)
+    optics = OpticsConfig(defocus=True, focus_distance_mm=60.0)
+    sharp, blurred = make_frame(plain), make_frame(replace(plain, optics=optics))
+    depth = np.stack([pixel_truth(scene.at_time(t), SMALL_CAMERA, projector).depth_mm for t in sharp.band_time_s])
+    assert np.ptp(np.nanmedian(depth, axis=(1, 2))) > 10  # the bands see the plane 10+ mm apart
+    expected = apply_optics(sharp.image, optics, band_wavelength_nm=np.arange(440.0, 721.0, 40.0),
+                            principal_point_px=(float(SMALL_CAMERA.K[0, 2]), float(SMALL_CAMERA.K[1, 2])),
+                            focal_px=SMALL_CAMERA.focal_px, pixel_pitch_um=SMALL_CAMERA.pixel_pitch_um,
+                            depth_mm=depth)
+    # as in the static case: the same render, float32 sums (the ms8 centres within 0.5 nm of nominal do
+    # not matter without axial colour)
+    np.testing.assert_allclose(blurred.image, expected, rtol=2e-4, atol=1e-6 * float(expected.max()))
