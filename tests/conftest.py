@@ -18,6 +18,17 @@ CSV_PROVENANCE = "# source: test\n# units: transmission, fraction 0-1\n# licence
 SMALL_CAMERA = CameraConfig(width_px=256, height_px=192)
 
 
+def image_moments(plane):
+    """(total, centroid (u, v), variance along u, variance along v) of a 2-D image, in float64."""
+    import numpy as np
+
+    v, u = np.mgrid[0:plane.shape[0], 0:plane.shape[1]]
+    p = plane.astype(np.float64)
+    total = p.sum()
+    cu, cv = (p * u).sum() / total, (p * v).sum() / total
+    return total, (cu, cv), (p * (u - cu) ** 2).sum() / total, (p * (v - cv) ** 2).sum() / total
+
+
 def spec_of(scene, camera, filter_set, settings, *, projector=None, sensor=None, **fields):
     """The slsim FrameSpec of a built Scene (its table), a CameraConfig, a FilterSet and RenderSettings."""
     from slsim.spec import FrameSpec

@@ -11,17 +11,9 @@ import pytest
 import slsim  # noqa: F401  (before drjit)
 from slsim.optics import (DEFOCUS_FIELDS, OpticsConfig, apply_optics, defocus_plane, defocus_radius_px,
                           defocus_weights, disc_kernel, load_camera_optics)
+from tests.conftest import image_moments
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-def _moments(plane):
-    """(total, centroid (u, v), variance along u, variance along v) of a 2-D image."""
-    v, u = np.mgrid[0:plane.shape[0], 0:plane.shape[1]]
-    p = plane.astype(np.float64)
-    total = p.sum()
-    cu, cv = (p * u).sum() / total, (p * v).sum() / total
-    return total, (cu, cv), (p * (u - cu) ** 2).sum() / total, (p * (v - cv) ** 2).sum() / total
 
 
 @pytest.mark.parametrize("wavelength_nm", [450.0, 550.0, 700.0])
@@ -69,7 +61,7 @@ def test_disc_kernel_is_the_pixel_coverage_of_a_disc(radius_px):
     assert k.sum() == pytest.approx(1.0, abs=1e-6)
     np.testing.assert_allclose(k, k.T, atol=1e-7)        # symmetric under the square's symmetries
     np.testing.assert_allclose(k, k[::-1], atol=1e-7)
-    _, centre, var_u, _ = _moments(k)
+    _, centre, var_u, _ = image_moments(k)
     # the disc (variance r^2 / 4 per axis) convolved with the pixel (1/12), sampled at the pixel centres:
     # within 2 % from r = 3 px (1.1 % at 3 px, 0.1 % at 7 px); narrower discs depart from it (+3.4 % at
     # 2 px, +18 % at 1 px: the coverage function is sampled too coarsely), which is why defocus_weights
@@ -84,7 +76,7 @@ def test_a_points_image_gets_its_discs_variance_and_keeps_its_energy(radius_px):
     image = np.zeros((72, 72), np.float32)
     image[36, 36] = 1.0
     out = defocus_plane(image, defocus_weights(np.full(image.shape, radius_px)))
-    total, (cu, cv), var_u, var_v = _moments(out)
+    total, (cu, cv), var_u, var_v = image_moments(out)
     assert total == pytest.approx(1.0, abs=1e-5)                # the weights sum to 1; float32 sums
     assert (cu, cv) == pytest.approx((36.0, 36.0), abs=1e-5)    # symmetric discs: the centroid stays
     # the mixture of the two discs about R is interpolated on their measured variances: R^2 / 4 to float32
@@ -103,7 +95,7 @@ def test_defocus_is_a_scatter_each_point_spreads_by_its_own_depth():
     radius[44, 44] = 0.0
     out = defocus_plane(image, defocus_weights(radius))
     near, far = out[:32, :32], out[32:, 32:]
-    assert _moments(near)[2] == pytest.approx(4.0 ** 2 / 4, rel=1e-4)
+    assert image_moments(near)[2] == pytest.approx(4.0 ** 2 / 4, rel=1e-4)
     assert far[12, 12] == pytest.approx(1.0, abs=1e-6) and far.sum() == pytest.approx(1.0, abs=1e-5)
 
 
@@ -137,9 +129,9 @@ def test_a_point_matches_mitsubas_thin_lens_camera(variant):
                         depth_mm=np.full((size, size), z_mm))[..., 0].astype(np.float64)
     radius_px = pupil_radius_mm * f_px * abs(1 / z_mm - 1 / d_f)
     assert 2.5 < radius_px < 3.0
-    _, _, var_pin, _ = _moments(pinhole)
-    total_thin, _, var_thin, _ = _moments(thin)
-    total_ours, _, var_ours, _ = _moments(ours)
+    _, _, var_pin, _ = image_moments(pinhole)
+    total_thin, _, var_thin, _ = image_moments(thin)
+    total_ours, _, var_ours, _ = image_moments(ours)
     assert total_ours == pytest.approx(pinhole.sum(), rel=1e-5)             # energy kept
     # Mitsuba's too: 4096 spp, its totals scatter by ~1.2 % between seeds (measured over seeds 3, 4)
     assert total_thin == pytest.approx(pinhole.sum(), rel=0.04)

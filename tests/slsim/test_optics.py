@@ -14,6 +14,7 @@ import slsim  # noqa: F401  (before drjit)
 from slio.validate import ConfigError
 from slsim.camera import CAMERAS_DIR
 from slsim.optics import OpticsConfig, apply_optics, band_centres_nm, load_camera_optics
+from tests.conftest import image_moments
 
 REPO = Path(__file__).resolve().parents[2]
 PITCH_UM = 4.65
@@ -23,15 +24,6 @@ WAVELENGTHS_NM = np.array([450.0, 550.0, 700.0])
 def _apply(image, optics, *, centre=(31.5, 31.5), focal_px=400.0, wavelengths=WAVELENGTHS_NM):
     return apply_optics(image, optics, band_wavelength_nm=wavelengths, principal_point_px=centre,
                         focal_px=focal_px, pixel_pitch_um=PITCH_UM)
-
-
-def _moments(plane):
-    """(total, centroid (u, v), variance along u, variance along v) of a 2-D image."""
-    v, u = np.mgrid[0:plane.shape[0], 0:plane.shape[1]]
-    p = plane.astype(np.float64)
-    total = p.sum()
-    cu, cv = (p * u).sum() / total, (p * v).sum() / total
-    return total, (cu, cv), (p * (u - cu) ** 2).sum() / total, (p * (v - cv) ** 2).sum() / total
 
 
 def _gaussian_spot(shape, u0, v0, sigma):
@@ -49,7 +41,7 @@ def test_point_source_has_the_psf_second_moment(aberration_um):
         # independent reference: the Airy pattern's least-squares Gaussian, sigma = 0.21 lambda / NA' with
         # NA' = 1 / (2 N) (Zhang et al. 2007), in quadrature with the aberration term, in pixels
         sigma_px = np.hypot(0.21 * wavelength * 1e-3 / (1 / (2 * 5.6)), aberration_um) / PITCH_UM
-        total, (cu, cv), var_u, var_v = _moments(out[..., c])
+        total, (cu, cv), var_u, var_v = image_moments(out[..., c])
         # the discrete Gaussian kernel's variance is sigma^2 exactly (0.05-0.3 px^2 here, also below a
         # pixel); 2 % covers float32 sums and the kernel's truncation at 6 sigma (< 1e-8 of the energy)
         assert var_u == pytest.approx(sigma_px ** 2, rel=0.02)
@@ -82,7 +74,7 @@ def test_lateral_ca_moves_a_spot_radially_by_k_delta_lambda_r():
     for c, wavelength in enumerate(WAVELENGTHS_NM):
         m = 1 + k * (wavelength - 550.0)  # -1 %, 0, +1.5 %: -0.61, 0, +0.92 px at r = 61.3 px
         expected = (centre[0] + m * (u0 - centre[0]), centre[1] + m * (v0 - centre[1]))
-        total, centroid, _, _ = _moments(out[..., c])
+        total, centroid, _, _ = image_moments(out[..., c])
         # analytic position: the magnified spot is a Gaussian of sigma 1.5 m there; bilinear resampling
         # of a 1.5 px Gaussian biases its centroid by < 0.01 px, well inside the 0.05 px asked
         assert centroid == pytest.approx(expected, abs=0.05)
