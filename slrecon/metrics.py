@@ -140,10 +140,12 @@ def countable_fibres(visible, label, truth_image, *, truth_uv_px=None, read_nois
     vis = np.asarray(visible, dtype=bool)
     F = len(vis)
     label = np.asarray(label)
-    img = np.asarray(truth_image, dtype=np.float64)
+    img = np.asarray(truth_image)
     if img.ndim == 2:
         img = img[..., None]
-    peak_px = img.max(axis=2).ravel()
+    # the channel maximum in the image's own dtype, then float64: the same values (the conversion is exact
+    # and monotonic) without a float64 copy of the whole (H, W, C) image
+    peak_px = img.max(axis=2).astype(np.float64).ravel()
     flat = label.ravel()
     keep = (flat >= 0) & (flat < F)
     area = np.bincount(flat[keep], minlength=F)
@@ -155,7 +157,7 @@ def countable_fibres(visible, label, truth_image, *, truth_uv_px=None, read_nois
         for f in np.flatnonzero((area == 0) & vis):
             if np.all(np.isfinite(t[f])):
                 i, j = int(np.clip(np.rint(t[f, 0]), 0, w - 1)), int(np.clip(np.rint(t[f, 1]), 0, h - 1))
-                peak[f] = img[j, i].max()
+                peak[f] = float(img[j, i].max())
     lit = vis | (area >= min_area_px)
     if read_noise_e is not None:
         strong = peak >= snr_min * np.sqrt(float(read_noise_e) ** 2 + np.maximum(peak, 0.0))
