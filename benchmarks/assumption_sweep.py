@@ -208,7 +208,8 @@ def main() -> int:
     print(text)
     why = "\n".join(f"- {a.name} (`{a.where}.{a.key}`, base {a.base:g}): {a.why}" for a in ASSUMPTIONS)
     write_file_atomic(out, json.dumps({"format": "assumption-sweep/1", "suite": str(suite_path.relative_to(REPO)),
-                                       "calibration": "each frame's true calibration (the board's bow: estimated at each value)",
+                                       "calibration": "each frame's true calibration (the board's bow: "
+                                                      "estimated at each value)",
                                        "rows": rows,
                                        "largest_move": {n: v for n, (_, v) in spread.items()},
                                        "ranges": {a.name: {"where": a.where, "key": a.key, "base": a.base,

@@ -1,14 +1,13 @@
 """An estimated calibration of the realistic profile (benchmarks/suites/heart_realistic.toml), reproducibly.
 
 Renders the calibration set in the realistic profile (``slsim calibration-set``: the 8-band camera ms8,
-1024 x 768, the icx204 CCD through the rigid endoscope (depth of field, blur, lateral colour, field stop,
-vignetting),
-the realistic probe (transmission spread, damaged fibres), 8 spot-carrying + 8 field board poses: the
-project's default, the paper gives no number; 8 spp), with the board of
+1024 x 768, the icx204 CCD through the rigid endoscope (depth of field, blur, lateral colour, field
+stop, vignetting), the realistic probe (transmission spread, damaged fibres), 8 spot-carrying + 8 field
+board poses: the project's default, the paper gives no number; 8 spp), with the board of
 benchmarks/calibrations/board_realistic.toml (printed 0.2 % large: a modelled printing scale error;
 bowed 0.15 mm, its centre proud of its corners: a modelled unflatness), then calibrates it as a user
-would (``slrecon calibrate``: the decoder's spots, not the truth's; the nominal 5.0 mm squares; ``--zero-tangent``, as docs/calibration.md
-recommends for a centred endoscope lens) and writes
+would (``slrecon calibrate``: the decoder's spots, not the truth's; the nominal 5.0 mm squares;
+``--zero-tangent``, as docs/calibration.md recommends for a centred endoscope lens) and writes
 
   benchmarks/calibrations/heart_realistic_ms8.json   the calibration (slbench suites' ``calibration``)
   benchmarks/calibrations/heart_realistic_ms8.md     its errors against the simulator's truth
@@ -108,16 +107,14 @@ def errors(path: Path, truth) -> dict:
             "skipped_poses": q.get("skipped_poses"), "n_rejected_points": q.get("n_rejected_points")}
 
 
-def markdown(runs: dict[str, dict], spp: int) -> str:
+def markdown(runs: dict[str, dict], spp: int, board: dict) -> str:
     cols = list(runs)
     r = [runs[c] for c in cols]
 
     def row(name, cell):
         return f"| {name} | " + " | ".join(cell(x) for x in r) + " |"
 
-    from slio.validate import read_toml
-
-    bow_mm = read_toml(BOARD, what="calibration board")["shape"][0].get("bow_mm", 0.0)
+    bow_mm = board.get("bow_mm", 0.0)
     lines = ["# Estimated calibration of the realistic profile (ms8, 1024 x 768)", "",
              f"`.venv/bin/python benchmarks/make_calibration.py` (spp {spp}): `slsim calibration-set --camera ms8 "
              f"--sensor icx204_rigid_endoscope --probe realistic --poses 8 --field-poses 8 --scene "
@@ -162,13 +159,14 @@ def main() -> int:
     runs = {}
     calibrate(poses, args.out, "--square-mm", str(NOMINAL_SQUARE_MM))
     runs["decoded spots, nominal 5.0 mm board (committed)"] = errors(args.out, truth)
+    board = read_toml(BOARD, what="calibration board")["shape"][0]
     with tempfile.TemporaryDirectory() as tmp:
-        board_mm = read_toml(BOARD)["shape"][0]["square_mm"]
+        board_mm = board["square_mm"]
         calibrate(poses, Path(tmp) / "exact_board.json", "--square-mm", str(board_mm))
         runs[f"decoded spots, true {board_mm} mm board"] = errors(Path(tmp) / "exact_board.json", truth)
         calibrate(poses, Path(tmp) / "manual.json", "--square-mm", str(NOMINAL_SQUARE_MM), "--truth-correspondences")
         runs["truth correspondences, nominal board"] = errors(Path(tmp) / "manual.json", truth)
-    text = markdown(runs, args.spp)
+    text = markdown(runs, args.spp, board)
     print(text)
     write_file_atomic(args.out.with_suffix(".md"), text)
     write_file_atomic(args.out.with_name(args.out.stem + "_errors.json"),

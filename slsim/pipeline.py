@@ -117,10 +117,10 @@ def make_frame(spec: FrameSpec, *, variant: str | None = None, progress: Progres
     truths = [(t, *truth_at[t if scene.motion is not None else 0.0]) for t in times]
     if not spec.optics.is_ideal:
         with stages("optics"):
-            # defocus: each channel blurred by the depth of the pass that rendered it
-            depth_of = {c: truth_at[t][1].depth_mm for t, channels in passes for c in channels}
-            depth = None if not spec.optics.defocus else depth_of[0] if len(passes) == 1 else \
-                np.stack([depth_of[c] for c in everything])
+            depth = None
+            if spec.optics.defocus:  # each channel blurred by the depth of the pass that rendered it
+                depth_of = {c: truth_at[t][1].depth_mm for t, channels in passes for c in channels}
+                depth = depth_of[0] if len(passes) == 1 else np.stack([depth_of[c] for c in everything])
             image = _through_optics(image, spec.optics, camera, filter_set, depth)
             if spec.white_image:
                 white = _through_optics(white, spec.optics, camera, filter_set, truths[0][2].depth_mm)
